@@ -1,0 +1,98 @@
+"""Running normalisers: observations (inside every policy) and reward scaling (in PPO).
+
+The observation normaliser lives *inside* the policy as buffers, so a checkpoint is
+self-contained and a transfer source applies its own statistics to a target robot's
+nodes (SPEC §2, §4). For graph observations ``[B, N, F]`` the statistics have shape
+``[F]``: one mean/variance per feature slot, shared over nodes, so they apply to any
+robot's graph whatever its number of nodes.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+class RunningNorm(nn.Module):
+    """Running mean/variance (parallel Welford / Chan et al.) with clipped standardisation.
+
+    Args:
+        shape: Shape of the trailing feature dims, e.g. ``(F,)`` for graph obs ``[B, N, F]``
+            or ``(D,)`` for flat obs ``[B, D]``. All leading dims are reduced over.
+        clip: Normalised values are clipped to ``[-clip, clip]``.
+        eps: Added to the variance before the square root.
+
+    Shapes:
+        update / forward input: ``[..., *shape]``; forward output: same shape, float32.
+    """
+
+    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, eps: float = 1e-8):
+        super().__init__()
+        self.shape = tuple(shape)
+        self.clip = clip
+        self.eps = eps
+        # float64 so that millions of updates do not drift.
+        self.register_buffer("mean", torch.zeros(self.shape, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(self.shape, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: Tensor) -> None:
+        """Folds a batch into the running statistics (reduces over all leading dims)."""
+        x = x.detach().to(torch.float64).reshape(-1, *self.shape)
+        if not torch.isfinite(x).all():
+            raise ValueError(
+                "non-finite observation passed to the normaliser; the environment produced "
+                "NaN or inf (check the model's stability, timestep and action scaling)."
+            )
+        batch_mean = x.mean(0)
+        batch_var = x.var(0, unbiased=False)
+        n = x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + n
+        new_mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta.pow(2) * self.count * n / total
+        self.mean.copy_(new_mean)
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def forward(self, x: Tensor) -> Tensor:
+        mean = self.mean.to(x.dtype)
+        std = torch.sqrt(self.var + self.eps).to(x.dtype)
+        return ((x - mean) / std).clamp(-self.clip, self.clip).float()
+
+    def extra_repr(self) -> str:
+        return f"shape={self.shape}, clip={self.clip}"
+
+
+class RewardScaler:
+    """Divides rewards by the running std of the discounted return (as SB3 VecNormalize).
+
+    One discounted-return accumulator per parallel env; reset where an episode ends.
+    State is a few floats and arrays, saved in training checkpoints for exact resume.
+    """
+
+    def __init__(self, num_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
+        self.gamma = gamma
+        self.clip = clip
+        self.eps = eps
+        self.returns = torch.zeros(num_envs, dtype=torch.float64)
+        self.stats = RunningNorm(())
+
+    def __call__(self, rewards: Tensor, dones: Tensor) -> Tensor:
+        """Scales ``rewards [E]``; ``dones [E]`` (terminated or truncated) reset returns."""
+        self.returns = self.returns * self.gamma + rewards.to(torch.float64)
+        self.stats.update(self.returns)
+        scaled = rewards.to(torch.float64) / torch.sqrt(self.stats.var + self.eps)
+        self.returns = self.returns * (~dones.bool())
+        return scaled.clamp(-self.clip, self.clip).float()
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return {
+            "returns": self.returns.clone(),
+            **{k: v.clone() for k, v in self.stats.state_dict().items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        self.returns = state["returns"].clone()
+        self.stats.load_state_dict({k: state[k] for k in ("mean", "var", "count")})

@@ -1,0 +1,120 @@
+"""The ``Policy`` protocol that every method implements, and the information it is built from.
+
+PPO never looks inside a policy: it calls ``distribution`` and ``value`` on raw
+observations and updates ``obs_normalizer`` with the raw rollout batch. The MLP baseline,
+the TURRET structured network, the transfer wrapper and later baselines all plug in here.
+
+Optional hook: a policy that defines ``set_training_progress(fraction: float)`` is told,
+before each update's rollout, the fraction of training done (``0`` at the start, ``< 1``
+at the last update); a transfer policy drives its ``p`` schedule from it. A policy that
+defines ``training_metrics() -> dict[str, float]`` has those values logged every update.
+Both must be functions of the training state alone so that a resumed run matches.
+
+Methods are registered by name with ``register_method(MethodSpec(...))``; ``get_method``
+finds them (see ``BUILTIN_METHOD_MODULES``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from collections.abc import Callable
+from typing import Any, Literal, Protocol, runtime_checkable
+
+from torch import Tensor
+from torch.distributions import Normal
+
+from turret.algos.normalize import RunningNorm
+from turret.envs.morphology import Morphology
+from turret.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvInfo:
+    """What a policy factory needs to know about its environment."""
+
+    env_id: str
+    """The turret env id the policy acts in."""
+    obs_shape: tuple[int, ...]
+    """Observation shape: ``(D,)`` flat or ``(N, F)`` graph."""
+    action_dim: int
+    """Number of actuators ``A``."""
+    morphology: Morphology | None
+    """The robot's graph (edges, node types); used by structured policies. ``None`` for an
+    env without one (e.g. a plain gymnasium task), which only flat methods accept."""
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """A Gaussian actor-critic over raw observations ``[B, *obs_shape]``."""
+
+    obs_normalizer: RunningNorm
+
+    def distribution(self, obs: Tensor) -> Normal:
+        """Action distribution with mean and std of shape ``[B, A]``."""
+        ...
+
+    def value(self, obs: Tensor) -> Tensor:
+        """State values ``[B]``."""
+        ...
+
+
+# --------------------------------------------------------------------------- methods
+
+#: Modules that register the built-in methods when imported (``register_method`` at module
+#: level). ``get_method`` imports them on first use, so importing this file stays cheap
+#: and free of import cycles. Add a module here to make its method known by name.
+BUILTIN_METHOD_MODULES: list[str] = ["turret.algos.mlp_policy"]
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodSpec:
+    """A training method: how to build its policy and what observations it reads."""
+
+    name: str
+    """Name used on the command line and in run directories (``"ppo"``, ``"turret"``)."""
+    obs_mode: Literal["flat", "graph"]
+    """Observation layout the policy consumes; passed to ``turret.make``."""
+    config_cls: type
+    """Frozen dataclass of the model's hyperparameters; ``config_cls()`` is the default."""
+    factory: Callable[[EnvInfo, Any], Policy]
+    """``factory(env_info, model_config) -> Policy``."""
+    description: str = ""
+    """One line for ``--help`` and listings."""
+
+
+_METHODS: dict[str, MethodSpec] = {}
+
+
+def register_method(spec: MethodSpec, *, overwrite: bool = False) -> MethodSpec:
+    """Makes ``spec`` available to ``get_method(spec.name)``; returns it."""
+    if not dataclasses.is_dataclass(spec.config_cls):
+        raise TypeError(f"method {spec.name!r}: config_cls must be a dataclass")
+    if spec.name in _METHODS and not overwrite and _METHODS[spec.name] is not spec:
+        raise ValueError(f"method {spec.name!r} is already registered")
+    _METHODS[spec.name] = spec
+    return spec
+
+
+def _import_builtins() -> None:
+    for module in BUILTIN_METHOD_MODULES:
+        importlib.import_module(module)
+
+
+def list_methods() -> list[str]:
+    """Names of all registered methods, sorted."""
+    _import_builtins()
+    return sorted(_METHODS)
+
+
+def get_method(name: str) -> MethodSpec:
+    """The registered method called ``name``.
+
+    Raises:
+        ConfigError: no method of that name; the message lists the known ones.
+    """
+    _import_builtins()
+    if name not in _METHODS:
+        known = ", ".join(sorted(_METHODS)) or "(none)"
+        raise ConfigError(f"unknown method {name!r}; known methods: {known}")
+    return _METHODS[name]

@@ -1,0 +1,275 @@
+"""A robot as a graph: the morphology graph of a compiled ``mujoco.MjModel`` (SPEC §2).
+
+Nodes are one root node (the body that carries the robot's free or planar root joints)
+followed by one node per actuated hinge joint, in actuator order, so that node ``i + 1``
+is the joint driven by ``action[i]``. Edges follow the kinematic tree: a joint node links
+to the nearest actuated joint above it (or to the root). When one body carries several
+actuated hinges (a Centipede torso's yaw and pitch, a Humanoid's hip), they form a chain
+in joint order, which is the order in which MuJoCo composes them. The result is a tree.
+
+Every node carries a feature vector of one width ``FEATURE_DIM`` for every robot, with the
+same physical meaning in the same slot (see ``FEATURE_SLOTS``), so a network trained on one
+robot reads any other robot's nodes. Features are gathered with fancy indexing from
+``MjData`` arrays; there is no per-node Python loop per step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from turret.errors import UnsupportedModelError
+
+#: Slot layout of a node feature vector: name -> slice. Root fields are zero on joint
+#: nodes and joint fields are zero on the root, so no slot ever changes meaning.
+FEATURE_SLOTS: dict[str, slice] = {
+    "is_root": slice(0, 1),
+    "is_joint": slice(1, 2),
+    "root_height": slice(2, 3),  # data.xpos[root, 2]
+    "root_quat": slice(3, 7),  # data.xquat[root] (w, x, y, z)
+    "root_linvel": slice(7, 10),  # data.cvel[root, 3:]: world-frame, at the subtree CoM
+    "root_angvel": slice(10, 13),  # data.cvel[root, :3]: world frame
+    "root_cfrc_ext": slice(13, 19),  # clip(data.cfrc_ext[root], -1, 1)
+    "joint_pos": slice(19, 20),  # data.qpos of the hinge
+    "joint_vel": slice(20, 21),  # data.qvel of the hinge
+    "joint_cfrc_ext": slice(21, 27),  # clip(data.cfrc_ext[body of the joint], -1, 1)
+    "joint_range": slice(27, 29),  # static: (low, high) in radians, (0, 0) if unlimited
+    "joint_gear": slice(29, 30),  # static: actuator gear / 100
+    "joint_axis": slice(30, 33),  # data.xaxis of the hinge (world frame)
+}
+FEATURE_DIM = 33
+CFRC_CLIP = 1.0
+GEAR_SCALE = 100.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Morphology:
+    """The morphology graph of one robot.
+
+    Attributes:
+        name: Robot name.
+        node_names: ``[N]`` root body name, then joint names in actuator order.
+        node_types: ``[N]`` ``"root"`` or ``"joint"``.
+        edges: ``[N - 1, 2]`` int array of undirected tree edges ``(parent, child)``.
+        actuator_of_node: ``[N]`` actuator index driving each node, ``-1`` for the root.
+        root_body: MuJoCo body id of the root body.
+        joint_ids: ``[N - 1]`` MuJoCo joint id of each joint node.
+        joint_bodies: ``[N - 1]`` MuJoCo body id carrying each joint node's hinge.
+        feature_dim: Width ``F`` of every node feature vector.
+    """
+
+    name: str
+    node_names: tuple[str, ...]
+    node_types: tuple[str, ...]
+    edges: np.ndarray
+    actuator_of_node: np.ndarray
+    root_body: int
+    joint_ids: np.ndarray
+    joint_bodies: np.ndarray
+    feature_dim: int = FEATURE_DIM
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.node_names)
+
+    @property
+    def num_actuators(self) -> int:
+        return self.num_nodes - 1
+
+    def adjacency(self, self_loops: bool = True) -> np.ndarray:
+        """Returns the ``[N, N]`` bool adjacency matrix (symmetric, optional self loops)."""
+        adj = np.zeros((self.num_nodes, self.num_nodes), dtype=bool)
+        adj[self.edges[:, 0], self.edges[:, 1]] = True
+        adj[self.edges[:, 1], self.edges[:, 0]] = True
+        if self_loops:
+            np.fill_diagonal(adj, True)
+        return adj
+
+    def to_dot(self) -> str:
+        """Graphviz DOT text of the graph (node label: index, name, actuator)."""
+        lines = [f'graph "{self.name}" {{', "  node [shape=box, fontname=Helvetica];"]
+        for i, (name, kind) in enumerate(zip(self.node_names, self.node_types, strict=True)):
+            act = self.actuator_of_node[i]
+            label = f"{i}: {name}" + (f"\\nactuator {act}" if act >= 0 else "\\nroot")
+            shape = ", shape=ellipse, style=bold" if kind == "root" else ""
+            lines.append(f'  n{i} [label="{label}"{shape}];')
+        lines += [f"  n{a} -- n{b};" for a, b in self.edges]
+        lines.append("}")
+        return "\n".join(lines) + "\n"
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable summary (stored in checkpoints)."""
+        return {
+            "name": self.name,
+            "num_nodes": self.num_nodes,
+            "node_names": list(self.node_names),
+            "node_types": list(self.node_types),
+            "edges": self.edges.tolist(),
+            "actuator_of_node": self.actuator_of_node.tolist(),
+            "feature_dim": self.feature_dim,
+        }
+
+
+def _find_root_body(model: mujoco.MjModel, actuated_bodies: set[int]) -> int:
+    """The child of the world body whose subtree holds the actuated joints."""
+    tops = set()
+    for body in actuated_bodies:
+        while model.body_parentid[body] != 0:
+            body = model.body_parentid[body]
+        tops.add(body)
+    if len(tops) != 1:
+        names = sorted(
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or str(b) for b in tops
+        )
+        raise UnsupportedModelError(
+            f"actuated joints hang under {len(tops)} separate top-level bodies {names}; "
+            "turret supports one robot per model: put every actuated body under a single "
+            "root body (a child of <worldbody>)."
+        )
+    return tops.pop()
+
+
+_JOINT_TYPE_NAMES = {0: "free", 1: "ball", 2: "slide", 3: "hinge"}
+_TRN_NAMES = {
+    0: "joint",
+    1: "joint-in-parent",
+    2: "slider-crank",
+    3: "tendon",
+    4: "site",
+    5: "body",
+}
+
+
+def _check_actuators(model: mujoco.MjModel) -> np.ndarray:
+    """Validates that every actuator is a motor on its own hinge; returns joint ids [A]."""
+    if model.nu == 0:
+        raise UnsupportedModelError(
+            "the model has no actuators; turret needs motor actuators on hinge joints "
+            "(<actuator><motor joint='...' gear='...'/></actuator>)."
+        )
+    joints = np.empty(model.nu, dtype=np.int64)
+    for a in range(model.nu):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+        trn = int(model.actuator_trntype[a])
+        if trn != mujoco.mjtTrn.mjTRN_JOINT:
+            kind = _TRN_NAMES.get(trn, str(trn))
+            raise UnsupportedModelError(
+                f"actuator '{name}' acts through a {kind} transmission; turret supports only "
+                "motors that drive a hinge joint directly (<motor joint='...'/>). "
+                "Tendon, site and body actuation are not supported."
+            )
+        if (
+            model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
+            or model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE
+        ):
+            raise UnsupportedModelError(
+                f"actuator '{name}' is not a plain motor (it has a bias or non-fixed gain, "
+                "e.g. a position or velocity servo); turret supports <motor> actuators only."
+            )
+        j = int(model.actuator_trnid[a, 0])
+        jtype = int(model.jnt_type[j])
+        if jtype != mujoco.mjtJoint.mjJNT_HINGE:
+            jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+            raise UnsupportedModelError(
+                f"actuator '{name}' drives the {_JOINT_TYPE_NAMES.get(jtype, jtype)} joint "
+                f"'{jname}'; turret supports actuated hinge joints only (free, ball and slide "
+                "joints may exist, e.g. as the root, but must not be actuated)."
+            )
+        joints[a] = j
+    uniq, counts = np.unique(joints, return_counts=True)
+    if (counts > 1).any():
+        j = int(uniq[counts > 1][0])
+        jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+        raise UnsupportedModelError(
+            f"joint '{jname}' is driven by {counts.max()} actuators; turret needs exactly one "
+            "motor per actuated joint (each joint is one graph node)."
+        )
+    return joints
+
+
+def extract_morphology(model: mujoco.MjModel, name: str = "robot") -> Morphology:
+    """Builds the morphology graph of a compiled model.
+
+    Raises:
+        UnsupportedModelError: the model has no actuators, an actuator is not a motor on
+            its own hinge joint, or the actuated joints do not sit under one root body.
+    """
+    joints = _check_actuators(model)
+    bodies = model.jnt_bodyid[joints]
+    root = _find_root_body(model, set(bodies.tolist()))
+    node_of_joint = {int(j): a + 1 for a, j in enumerate(joints)}
+
+    def last_actuated_on(body: int, before_joint: int | None = None) -> int | None:
+        start, count = model.body_jntadr[body], model.body_jntnum[body]
+        ids = [j for j in range(start, start + count) if j in node_of_joint]
+        if before_joint is not None:
+            ids = [j for j in ids if j < before_joint]
+        return ids[-1] if ids else None
+
+    edges = []
+    for a, j in enumerate(joints):
+        body = int(bodies[a])
+        parent_joint = last_actuated_on(body, before_joint=int(j))
+        while parent_joint is None and body != root:
+            body = int(model.body_parentid[body])
+            parent_joint = last_actuated_on(body)
+        parent = 0 if parent_joint is None else node_of_joint[parent_joint]
+        edges.append((parent, a + 1))
+
+    def jname(j: int) -> str:
+        return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, int(j)) or f"joint{j}"
+
+    root_name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, root) or "root"
+    return Morphology(
+        name=name,
+        node_names=(root_name, *(jname(j) for j in joints)),
+        node_types=("root",) + ("joint",) * len(joints),
+        edges=np.asarray(edges, dtype=np.int64).reshape(-1, 2),
+        actuator_of_node=np.arange(-1, len(joints), dtype=np.int64),
+        root_body=root,
+        joint_ids=joints,
+        joint_bodies=bodies.astype(np.int64),
+    )
+
+
+class NodeFeatures:
+    """Computes the ``[N, F]`` node features of a morphology from ``MjData``.
+
+    Static slots (type one-hot, joint range, gear) are written once into a template; each
+    call copies the template and fills the dynamic slots with vectorised gathers.
+    """
+
+    def __init__(self, model: mujoco.MjModel, morphology: Morphology):
+        self.morphology = morphology
+        m = morphology
+        self._root = m.root_body
+        self._qadr = model.jnt_qposadr[m.joint_ids]
+        self._dadr = model.jnt_dofadr[m.joint_ids]
+        self._jbody = m.joint_bodies
+        self._jids = m.joint_ids
+        s = FEATURE_SLOTS
+        t = np.zeros((m.num_nodes, m.feature_dim), dtype=np.float32)
+        t[0, s["is_root"]] = 1.0
+        t[1:, s["is_joint"]] = 1.0
+        limited = model.jnt_limited[m.joint_ids].astype(bool)
+        t[1:, s["joint_range"]] = model.jnt_range[m.joint_ids] * limited[:, None]
+        t[1:, s["joint_gear"]] = model.actuator_gear[:, :1] / GEAR_SCALE
+        self._template = t
+
+    def __call__(self, data: mujoco.MjData) -> np.ndarray:
+        """Returns float32 ``[N, F]`` features of the current state."""
+        s = FEATURE_SLOTS
+        x = self._template.copy()
+        r = self._root
+        x[0, s["root_height"]] = data.xpos[r, 2]
+        x[0, s["root_quat"]] = data.xquat[r]
+        x[0, s["root_linvel"]] = data.cvel[r, 3:]
+        x[0, s["root_angvel"]] = data.cvel[r, :3]
+        x[0, s["root_cfrc_ext"]] = np.clip(data.cfrc_ext[r], -CFRC_CLIP, CFRC_CLIP)
+        x[1:, s["joint_pos"].start] = data.qpos[self._qadr]
+        x[1:, s["joint_vel"].start] = data.qvel[self._dadr]
+        x[1:, s["joint_cfrc_ext"]] = np.clip(data.cfrc_ext[self._jbody], -CFRC_CLIP, CFRC_CLIP)
+        x[1:, s["joint_axis"]] = data.xaxis[self._jids]
+        return x
