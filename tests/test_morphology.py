@@ -216,3 +216,12 @@ def test_missing_and_invalid_files(tmp_path):
     bad.write_text("<mujoco><worldbody><geom type='nosuchtype'/></worldbody></mujoco>")
     with pytest.raises(UnsupportedModelError, match="is not a valid MJCF model"):
         turret.make(str(bad))
+
+
+def test_morphology_dict_round_trip():
+    from turret.envs.morphology import Morphology
+
+    m = _make("Centipede-5").unwrapped.morphology
+    back = Morphology.from_dict(m.to_dict())
+    assert back.to_dict() == m.to_dict()
+    assert (back.adjacency() == m.adjacency()).all()

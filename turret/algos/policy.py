@@ -9,6 +9,9 @@ before each update's rollout, the fraction of training done (``0`` at the start,
 at the last update); a transfer policy drives its ``p`` schedule from it. A policy that
 defines ``training_metrics() -> dict[str, float]`` has those values logged every update.
 Both must be functions of the training state alone so that a resumed run matches.
+A policy that defines ``rollout_aux(obs [B, ...]) -> Tensor [B, K] | None`` computes
+per-sample inputs once per rollout (a transfer's frozen sources); PPO shuffles them with
+their samples and passes them to ``evaluate_actions(obs, actions, aux)``.
 
 Methods are registered by name with ``register_method(MethodSpec(...))``; ``get_method``
 finds them (see ``BUILTIN_METHOD_MODULES``).
@@ -64,7 +67,11 @@ class Policy(Protocol):
 #: Modules that register the built-in methods when imported (``register_method`` at module
 #: level). ``get_method`` imports them on first use, so importing this file stays cheap
 #: and free of import cycles. Add a module here to make its method known by name.
-BUILTIN_METHOD_MODULES: list[str] = ["turret.algos.mlp_policy"]
+BUILTIN_METHOD_MODULES: list[str] = [
+    "turret.algos.mlp_policy",
+    "turret.nn.structured",
+    "turret.transfer.sources",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,3 +125,21 @@ def get_method(name: str) -> MethodSpec:
         known = ", ".join(sorted(_METHODS)) or "(none)"
         raise ConfigError(f"unknown method {name!r}; known methods: {known}")
     return _METHODS[name]
+
+
+def evaluate_actions(
+    policy: Policy, obs: Tensor, actions: Tensor, aux: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``(log_prob [B], entropy [B], value [B])`` of ``actions [B, A]`` in raw ``obs``.
+
+    A policy may define ``evaluate_actions(obs, actions)`` itself to share work between
+    actor and critic (normalise once); otherwise ``distribution`` and ``value`` are used.
+    ``aux [B, K]`` is what the policy's optional ``rollout_aux(obs)`` returned for these
+    samples (passed only when it is not None).
+    """
+    if aux is not None:
+        return policy.evaluate_actions(obs, actions, aux)
+    if hasattr(policy, "evaluate_actions"):
+        return policy.evaluate_actions(obs, actions)
+    dist = policy.distribution(obs)
+    return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), policy.value(obs)

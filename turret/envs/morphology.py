@@ -108,8 +108,31 @@ class Morphology:
             "node_types": list(self.node_types),
             "edges": self.edges.tolist(),
             "actuator_of_node": self.actuator_of_node.tolist(),
+            "root_body": int(self.root_body),
+            "joint_ids": self.joint_ids.tolist(),
+            "joint_bodies": self.joint_bodies.tolist(),
             "feature_dim": self.feature_dim,
         }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Morphology:
+        """Inverse of ``to_dict``: a checkpoint rebuilds its network's graph without the env."""
+        n = len(d["node_names"])
+        if d.get("feature_dim", FEATURE_DIM) != FEATURE_DIM:
+            raise ValueError(
+                f"the morphology has feature width {d['feature_dim']}, this turret version "
+                f"uses {FEATURE_DIM}; it was saved by an incompatible version."
+            )
+        return cls(
+            name=d["name"],
+            node_names=tuple(d["node_names"]),
+            node_types=tuple(d["node_types"]),
+            edges=np.asarray(d["edges"], dtype=np.int64).reshape(-1, 2),
+            actuator_of_node=np.asarray(d["actuator_of_node"], dtype=np.int64),
+            root_body=int(d.get("root_body", -1)),
+            joint_ids=np.asarray(d.get("joint_ids", [-1] * (n - 1)), dtype=np.int64),
+            joint_bodies=np.asarray(d.get("joint_bodies", [-1] * (n - 1)), dtype=np.int64),
+        )
 
 
 def _find_root_body(model: mujoco.MjModel, actuated_bodies: set[int]) -> int:
@@ -273,3 +296,26 @@ class NodeFeatures:
         x[1:, s["joint_cfrc_ext"]] = np.clip(data.cfrc_ext[self._jbody], -CFRC_CLIP, CFRC_CLIP)
         x[1:, s["joint_axis"]] = data.xaxis[self._jids]
         return x
+
+
+def describe(morphology: Morphology, model: mujoco.MjModel) -> str:
+    """A plain-text table of a robot's graph: what the network sees."""
+    m = morphology
+    parent = {int(b): int(a) for a, b in m.edges}
+    rows = [
+        f"{m.name}: {m.num_nodes} nodes ({m.num_actuators} actuated hinges + root), "
+        f"{len(m.edges)} edges, node features F = {m.feature_dim}",
+        f"{'node':>4}  {'type':<5}  {'name':<24}  {'actuator':>8}  {'parent':>6}  {'gear':>6}  range (deg)",
+    ]
+    for i, (name, kind) in enumerate(zip(m.node_names, m.node_types, strict=True)):
+        if kind == "root":
+            rows.append(f"{i:>4}  {kind:<5}  {name:<24}  {'-':>8}  {'-':>6}  {'-':>6}  -")
+            continue
+        a, j = int(m.actuator_of_node[i]), int(m.joint_ids[i - 1])
+        lo, hi = np.rad2deg(model.jnt_range[j]) if model.jnt_limited[j] else (np.nan, np.nan)
+        rng = f"[{lo:.0f}, {hi:.0f}]" if np.isfinite(lo) else "unlimited"
+        rows.append(
+            f"{i:>4}  {kind:<5}  {name:<24}  {a:>8}  {parent[i]:>6}  "
+            f"{model.actuator_gear[a, 0]:>6.0f}  {rng}"
+        )
+    return "\n".join(rows)

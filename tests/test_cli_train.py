@@ -1,0 +1,161 @@
+"""``turret train`` / ``turret eval``: the run directory, bad input, and a real kill and resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from turret.algos.ppo import TIME_COLUMNS
+from turret.cli import main
+
+TINY = ["--num-envs", "4", "--ppo.steps-per-update", "256", "--ppo.num-minibatches", "4"]
+
+
+def train_args(run_dir: Path, *extra: str, steps: int = 768) -> list[str]:
+    return ["train", "--env", "Hopper", "--method", "ppo", "--total-timesteps", str(steps),
+            "--seed", "5", "--run-dir", str(run_dir), "--checkpoint-every", "1", *TINY, *extra]  # fmt: skip
+
+
+def snapshot(path: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()
+    }
+
+
+def rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLUMNS} for r in csv.DictReader(f)]
+
+
+def fail(argv: list[str], capsys) -> str:
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    return capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("cli") / "run"
+    main(train_args(run_dir))
+    return run_dir
+
+
+def test_train_writes_the_run_directory(finished_run):
+    config = json.loads((finished_run / "config.json").read_text())
+    assert config["run"]["env"] == "Hopper" and config["run"]["ppo"]["steps_per_update"] == 256
+    assert config["method"] == "ppo" and config["model"]["hidden_sizes"] == [64, 64]
+    assert config["code_version"]["turret"] and "git_commit" in config["code_version"]
+    with open(finished_run / "metrics.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [int(r["global_step"]) for r in table] == [256, 512, 768]
+    assert {"charts/episodic_return", "losses/approx_kl", "charts/SPS", "time"} <= set(table[0])
+    assert list((finished_run / "tb").glob("events.out.tfevents.*"))
+    assert (finished_run / "model.safetensors").is_file() and (
+        finished_run / "model.json"
+    ).is_file()
+    assert (finished_run / "checkpoints" / "update_000003.safetensors").is_file()
+    assert not list(finished_run.rglob(".*.tmp*"))  # no temp files left behind
+
+
+def test_eval_prints_mean_and_std(finished_run, capsys):
+    main(["eval", "--run", str(finished_run), "--episodes", "3"])
+    out = capsys.readouterr().out
+    assert "return over 3 episodes: mean" in out and "std" in out
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env", "Hoper"], "unknown env id 'Hoper'"),
+        (["--method", "mlp"], "unknown method 'mlp'; known methods: ppo"),
+        (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+        (["--total-timesteps", "-5"], "--total-timesteps must be positive"),
+        (["--num-envs", "3"], "multiple of --num-envs"),
+    ],
+)
+def test_bad_input_is_a_clear_error_and_creates_nothing(tmp_path, capsys, flags, message):
+    err = fail([*train_args(tmp_path / "run"), *flags], capsys)
+    assert message in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_fresh_start_in_a_used_run_dir_is_refused(finished_run, capsys):
+    before = snapshot(finished_run)
+    err = fail(train_args(finished_run), capsys)
+    assert "already exists and is not empty; pass --resume" in err
+    assert snapshot(finished_run) == before
+
+
+def test_resume_with_a_different_config_is_refused(finished_run, capsys):
+    before = snapshot(finished_run)
+    err = fail([*train_args(finished_run, "--resume"), "--seed", "6"], capsys)
+    assert "config differs" in err and "run.seed: 5 (saved) vs 6 (given)" in err
+    assert snapshot(finished_run) == before
+
+
+def test_resume_without_a_run_is_refused(tmp_path, capsys):
+    err = fail(train_args(tmp_path / "nothing", "--resume"), capsys)
+    assert "holds no run" in err
+
+
+@pytest.mark.parametrize("damage", ["truncate", "corrupt"])
+def test_resume_from_a_damaged_checkpoint_is_refused(tmp_path, capsys, damage):
+    run_dir = tmp_path / "run"
+    main(train_args(run_dir, steps=512))
+    tensors = run_dir / "checkpoints" / "update_000002.safetensors"
+    blob = tensors.read_bytes()
+    flipped = blob[:-1] + bytes([blob[-1] ^ 0xFF])
+    tensors.write_bytes(blob[: len(blob) // 2] if damage == "truncate" else flipped)
+    before = snapshot(run_dir)
+    err = fail(train_args(run_dir, "--resume", steps=512), capsys)
+    assert "truncated or corrupt" in err
+    assert snapshot(run_dir) == before
+
+
+def test_resume_of_a_finished_run_changes_nothing(finished_run):
+    before = {k: v for k, v in snapshot(finished_run).items() if not k.startswith("tb")}
+    main(train_args(finished_run, "--resume"))
+    after = {k: v for k, v in snapshot(finished_run).items() if not k.startswith("tb")}
+    assert after == before
+
+
+def test_sigkill_and_resume_equals_uninterrupted(tmp_path):
+    steps = 10 * 256
+    main(train_args(tmp_path / "full", steps=steps))
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "turret.cli", *train_args(killed, steps=steps)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    try:  # kill it at some point after the third update, wherever it is
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (killed / "metrics.csv").exists() and len(rows(killed)) >= 3:
+                break
+            time.sleep(0.02)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL) if proc.poll() is None else None
+        proc.wait()
+    assert 3 <= len(rows(killed)) < 10, "the run finished before it could be killed"
+    main(train_args(killed, "--resume", steps=steps))
+    assert rows(killed) == rows(tmp_path / "full")
+
+
+def test_resume_repairs_a_half_written_model_and_removes_temp_files(tmp_path):
+    from turret.experiments.checkpoint import load_policy
+
+    run_dir = tmp_path / "run"
+    main(train_args(run_dir, steps=512))
+    model = run_dir / "model.safetensors"
+    model.write_bytes(model.read_bytes()[:100])  # as if killed while replacing the pair
+    (run_dir / ".model.json.tmp123").write_text("{")
+    main(train_args(run_dir, "--resume", steps=512))
+    load_policy(run_dir)
+    assert not list(run_dir.glob(".*.tmp*"))

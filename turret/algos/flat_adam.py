@@ -1,0 +1,104 @@
+"""Adam (Kingma & Ba 2015) with global gradient-norm clipping, over one flat parameter buffer.
+
+PPO's minibatches are small (64 samples), so on a CPU the time of an optimiser step is
+mostly per-tensor overhead: ``clip_grad_norm_`` and ``torch.optim.Adam`` each loop over
+every parameter tensor and go through several Python layers. ``FlatAdam`` makes the
+trainable parameters of a module views into one contiguous tensor, and their ``.grad``
+views into one contiguous gradient (backward accumulates into an existing ``.grad`` in
+place), so zeroing, clipping and the update are a few operations on one tensor. The
+arithmetic is that of ``clip_grad_norm_`` followed by ``torch.optim.Adam``
+(``foreach=False``), which ``tests/test_ppo_train.py`` checks.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+class FlatAdam:
+    """Adam over all trainable parameters of ``module``, with gradient-norm clipping.
+
+    Args:
+        module: Its parameters with ``requires_grad`` (one dtype) are flattened in place;
+            frozen parameters are left alone.
+        lr: Step size (change it with ``set_lr``).
+        eps: Added to the denominator.
+        max_grad_norm: Gradients are scaled so that their global L2 norm is at most this.
+        betas: Adam's moment decay rates.
+    """
+
+    def __init__(
+        self,
+        module: nn.Module,
+        lr: float,
+        eps: float,
+        max_grad_norm: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+    ):
+        self.params = [q for q in module.parameters() if q.requires_grad]
+        if not self.params or len({q.dtype for q in self.params}) != 1:
+            raise TypeError("FlatAdam needs trainable parameters of one dtype")
+        self.flat = torch.cat([q.detach().reshape(-1) for q in self.params])
+        self.grad = torch.zeros_like(self.flat)
+        offset = 0
+        for q in self.params:
+            n = q.numel()
+            q.data = self.flat[offset : offset + n].view_as(q)
+            q.grad = self.grad[offset : offset + n].view_as(q)
+            offset += n
+        self.lr, self.eps, self.betas, self.max_grad_norm = lr, eps, betas, max_grad_norm
+        self.steps = 0
+        self.exp_avg = torch.zeros_like(self.flat)
+        self.exp_avg_sq = torch.zeros_like(self.flat)
+
+    def set_lr(self, lr: float) -> None:
+        self.lr = lr
+
+    def zero_grad(self) -> None:
+        self.grad.zero_()
+
+    @torch.no_grad()
+    def step(self) -> Tensor:
+        """Clips the accumulated gradient and takes an Adam step.
+
+        Returns:
+            The gradient norm before clipping. If it is not finite no step is taken (the
+            caller reports it) and the parameters stay as they were.
+        """
+        if self.params[0].grad is None or self.params[0].grad.data_ptr() != self.grad.data_ptr():
+            raise RuntimeError("a parameter's .grad was replaced; FlatAdam needs in-place grads")
+        grad = self.grad
+        norm = torch.linalg.vector_norm(grad)
+        if not torch.isfinite(norm):
+            return norm
+        grad.mul_((self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
+        beta1, beta2 = self.betas
+        self.steps += 1
+        self.exp_avg.lerp_(grad, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        step_size = self.lr / (1 - beta1**self.steps)
+        denom = (self.exp_avg_sq.sqrt() / math.sqrt(1 - beta2**self.steps)).add_(self.eps)
+        self.flat.addcdiv_(self.exp_avg, denom, value=-step_size)
+        return norm
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "lr": self.lr,
+            "exp_avg": self.exp_avg.clone(),
+            "exp_avg_sq": self.exp_avg_sq.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["exp_avg"].shape != self.exp_avg.shape:
+            raise ValueError(
+                f"optimizer state has {state['exp_avg'].numel()} parameters, "
+                f"the policy {self.exp_avg.numel()}"
+            )
+        self.steps, self.lr = int(state["steps"]), float(state["lr"])
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])

@@ -1,0 +1,386 @@
+"""PPO (Schulman et al. 2017): the one training loop that every method shares.
+
+Read top to bottom, ``train`` is CleanRL's ``ppo_continuous_action.py`` loop with these
+choices (SPEC §5):
+
+- Rollouts of ``steps_per_update`` steps over ``num_envs`` in-process envs (``VecEnv``),
+  actions sampled from ``policy.distribution`` for all envs in one batched call.
+- The observation normaliser inside the policy is frozen during a rollout and updated with
+  the rollout's observations right after it; log-probabilities and values of the rollout
+  are then computed in one batched pass with the updated statistics, so the PPO ratio is
+  exactly 1 at the first minibatch, and GAE, SGD and the next rollout share one normaliser.
+- Rewards are scaled by the running std of the discounted return (``RewardScaler``).
+- Truncated episodes are bootstrapped from the real final observation, terminated ones
+  are not (``compute_gae``).
+- Checkpoints at update boundaries hold the whole training state, envs included, so a
+  resumed run continues bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from turret.algos.flat_adam import FlatAdam
+from turret.algos.normalize import RewardScaler
+from turret.algos.policy import EnvInfo, MethodSpec, Policy, evaluate_actions, get_method
+from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_loss
+from turret.algos.vec_env import VecEnv, make_env
+from turret.errors import CheckpointError, ConfigError, TurretError
+from turret.experiments.checkpoint import load_checkpoint, policy_meta, save_checkpoint, save_policy
+from turret.experiments.config import PPOConfig, RunConfig, to_dict, validate
+from turret.experiments.run_dir import RunDir, code_version
+
+log = logging.getLogger(__name__)
+
+#: Metric columns that depend on wall-clock time (excluded when comparing runs).
+TIME_COLUMNS = ("charts/SPS", "time", "time/rollout_s", "time/optimize_s")
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What ``train`` returns."""
+
+    run_dir: RunDir
+    policy: nn.Module
+    metrics: list[dict[str, Any]]
+    """Rows logged by this call (a resumed call returns only its own rows)."""
+
+
+def train(
+    cfg: RunConfig,
+    model_cfg: Any = None,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Trains ``cfg.method`` on ``cfg.env`` with PPO; writes everything to the run directory.
+
+    Args:
+        cfg: The run (``resume=True`` continues the run directory's last checkpoint).
+        model_cfg: The method's model config (default: ``spec.config_cls()``).
+        callback: Called with each update's metrics row (the CLI's progress bar).
+
+    Raises:
+        ConfigError: invalid config, unknown method, run directory conflicts.
+        UnknownEnvError: unknown env id.
+        CheckpointError: the checkpoint to resume from is missing or corrupt.
+        TurretError: non-finite observation, reward or loss (the last checkpoint stays).
+    """
+    validate(cfg)
+    spec = get_method(cfg.method)
+    model_cfg = spec.config_cls() if model_cfg is None else model_cfg
+    p = cfg.ppo
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+
+    # Envs and policy first: an unknown env or a bad model fails before the run dir is touched.
+    envs = make_vec_env(cfg, spec)
+    try:
+        info = env_info_of(envs, cfg.env)
+        policy = build_policy(spec, info, model_cfg)
+        full_config, compare = run_config_dict(cfg, spec, model_cfg)
+        run = RunDir.prepare(cfg.resolved_run_dir, full_config, resume=cfg.resume, compare=compare)
+        optimizer = FlatAdam(
+            policy, lr=p.learning_rate, eps=p.adam_eps, max_grad_norm=p.max_grad_norm
+        )
+        reward_scaler = RewardScaler(cfg.num_envs, p.gamma, clip=p.reward_clip)
+        latest = run.latest_checkpoint() if cfg.resume else None
+        if latest is None:
+            envs.reset()
+            progress = {"update": 0, "global_step": 0, "elapsed": 0.0}
+        else:
+            state, _ = load_checkpoint(latest)
+            progress = restore_training_state(state, policy, optimizer, reward_scaler, envs)
+            try:  # a kill between writing model.safetensors and model.json breaks the pair
+                load_checkpoint(run.model_stem)
+            except CheckpointError:
+                save_policy(
+                    run.model_stem,
+                    policy,
+                    {**policy_meta(spec.name, model_cfg, info, spec.obs_mode), **progress},
+                )
+            log.info(
+                "resumed %s at update %d (step %d)",
+                run.path,
+                progress["update"],
+                progress["global_step"],
+            )
+        if cfg.resume:
+            run.remove_temp_files()
+        metrics_log = run.open_metrics(
+            progress["update"], progress["global_step"], resuming=cfg.resume
+        )
+    except BaseException:
+        envs.close()
+        raise
+    if progress["update"] >= cfg.num_updates:
+        log.info("%s is already complete (%d updates)", run.path, progress["update"])
+
+    T, E = cfg.steps_per_env, cfg.num_envs
+    obs_buf = torch.zeros((T, E, *envs.obs_shape))
+    next_obs_buf = torch.zeros_like(obs_buf)
+    actions_buf = torch.zeros((T, E, envs.action_dim))
+    rewards_buf = torch.zeros((T, E))
+    terminated_buf = torch.zeros((T, E), dtype=torch.bool)
+    dones_buf = torch.zeros((T, E), dtype=torch.bool)
+    env_obs = torch.from_numpy(envs.obs)  # shares memory with the envs' buffer
+    meta = policy_meta(spec.name, model_cfg, info, spec.obs_mode)
+
+    rows: list[dict[str, Any]] = []
+    global_step = progress["global_step"]
+    session_start, session_step = time.perf_counter(), global_step
+    try:
+        for update in range(progress["update"], cfg.num_updates):
+            lr = (
+                p.learning_rate * (1.0 - update / cfg.num_updates)
+                if p.anneal_lr
+                else p.learning_rate
+            )
+            optimizer.set_lr(lr)
+            if hasattr(policy, "set_training_progress"):
+                policy.set_training_progress(update / cfg.num_updates)
+
+            # ---- rollout
+            t_rollout = time.perf_counter()
+            ep_returns, ep_lengths = [], []
+            policy.eval()
+            with torch.no_grad():
+                for t in range(T):
+                    obs_buf[t] = env_obs
+                    action = policy.distribution(obs_buf[t]).sample()
+                    actions_buf[t] = action
+                    step = envs.step(action.numpy())
+                    next_obs_buf[t] = torch.from_numpy(step.next_obs)
+                    dones = torch.from_numpy(step.terminated | step.truncated)
+                    rewards = torch.from_numpy(step.rewards)
+                    rewards_buf[t] = reward_scaler(rewards, dones) if p.norm_reward else rewards
+                    terminated_buf[t] = torch.from_numpy(step.terminated)
+                    dones_buf[t] = dones
+                    ep_returns += step.episode_returns.tolist()
+                    ep_lengths += step.episode_lengths.tolist()
+            global_step += T * E
+
+            # ---- normaliser, then log-probs, values and advantages of the rollout
+            b_obs = obs_buf.reshape(T * E, *envs.obs_shape)
+            b_actions = actions_buf.reshape(T * E, -1)
+            with torch.no_grad():
+                if p.norm_obs:
+                    policy.obs_normalizer.update(b_obs)
+                # Per-sample inputs a policy computes once per rollout (a transfer's frozen
+                # sources); they travel with their samples through the minibatches.
+                b_aux = policy.rollout_aux(b_obs) if hasattr(policy, "rollout_aux") else None
+                b_logprobs, _, b_values = evaluate_actions(policy, b_obs, b_actions, b_aux)
+                next_values = policy.value(next_obs_buf.reshape(T * E, *envs.obs_shape))
+                advantages, returns = compute_gae(
+                    rewards_buf, b_values.reshape(T, E), next_values.reshape(T, E),
+                    terminated_buf, dones_buf, p.gamma, p.gae_lambda,
+                )  # fmt: skip
+            b_returns = returns.reshape(-1)
+
+            # ---- optimise: update_epochs passes of shuffled minibatches
+            t_optimize = time.perf_counter()
+            policy.train()
+            batch = (b_obs, b_actions, b_logprobs, advantages.reshape(-1), b_returns, b_values)
+            batch += () if b_aux is None else (b_aux,)
+            stats = []
+            for epoch in range(p.update_epochs):
+                perm = torch.randperm(T * E)
+                shuffled = [x[perm] for x in batch]
+                epoch_kl = []
+                for start in range(0, T * E, p.minibatch_size):
+                    mb = [x[start : start + p.minibatch_size] for x in shuffled]
+                    optimizer.zero_grad()
+                    out = minibatch_gradients(policy, p, *mb)
+                    grad_norm = optimizer.step()
+                    if not torch.isfinite(grad_norm):
+                        raise TurretError(
+                            f"non-finite loss or gradient at update {update + 1}, epoch {epoch + 1} "
+                            f"(policy_loss={out.policy_loss.item()}, value_loss="
+                            f"{out.value_loss.item()}, grad_norm={grad_norm.item()}); try a lower "
+                            f"--ppo.learning-rate. The last good checkpoint is kept: "
+                            f"{run.latest_checkpoint()}"
+                        )
+                    stats.append(torch.stack([*out[1:], grad_norm]))
+                    epoch_kl.append(out.approx_kl)
+                if p.target_kl is not None and torch.stack(epoch_kl).mean() > p.target_kl:
+                    break
+
+            # ---- log
+            pl, vl, ent, kl, clipfrac, gn = torch.stack(stats).mean(0).tolist()
+            now = time.perf_counter()
+            row = {
+                "global_step": global_step,
+                "update": update + 1,
+                "charts/episodic_return": float(np.mean(ep_returns))
+                if ep_returns
+                else float("nan"),
+                "charts/episodic_length": float(np.mean(ep_lengths))
+                if ep_lengths
+                else float("nan"),
+                "charts/episodes": len(ep_returns),
+                "charts/learning_rate": lr,
+                "losses/policy_loss": pl,
+                "losses/value_loss": vl,
+                "losses/entropy": ent,
+                "losses/approx_kl": kl,
+                "losses/clipfrac": clipfrac,
+                "losses/grad_norm": gn,
+                "losses/explained_variance": explained_variance(b_values, b_returns),
+                **(policy.training_metrics() if hasattr(policy, "training_metrics") else {}),
+                "charts/SPS": (global_step - session_step) / (now - session_start),
+                "time": progress["elapsed"] + now - session_start,
+                "time/rollout_s": t_optimize - t_rollout,
+                "time/optimize_s": now - t_optimize,
+            }
+            metrics_log.log(row)
+            rows.append(row)
+            if callback is not None:
+                callback(row)
+
+            # ---- checkpoint (policy for eval, then the full training state)
+            if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.num_updates:
+                done = {"update": update + 1, "global_step": global_step, "elapsed": row["time"]}
+                save_policy(run.model_stem, policy, {**meta, **done})
+                stem = run.checkpoint_stem(update + 1)
+                state = training_state(policy, optimizer, reward_scaler, envs, done)
+                save_checkpoint(
+                    stem, state, {"kind": "training", **meta, "config": full_config["run"]}
+                )
+                run.commit_checkpoint(stem)
+    finally:
+        metrics_log.close()
+        envs.close()
+    return TrainResult(run_dir=run, policy=policy, metrics=rows)
+
+
+def minibatch_gradients(
+    policy: nn.Module,
+    p: PPOConfig,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    old_logprob: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor,
+    aux: torch.Tensor | None = None,
+) -> PPOLoss:
+    """The PPO loss pieces of one minibatch, with the loss's gradients added to ``.grad``.
+
+    Autograd through ``evaluate_actions`` and ``ppo_loss``, unless the policy differentiates
+    itself (``ppo_gradients``: the MLP baseline, tested to match autograd).
+    """
+    if hasattr(policy, "ppo_gradients"):
+        return policy.ppo_gradients(obs, actions, old_logprob, advantages, returns, old_values, p)
+    new_logprob, entropy, new_values = evaluate_actions(policy, obs, actions, aux)
+    out = ppo_loss(
+        new_logprob, old_logprob, advantages, new_values, returns, entropy,
+        clip_coef=p.clip_coef, vf_coef=p.vf_coef, ent_coef=p.ent_coef, norm_adv=p.norm_adv,
+        old_values=old_values, clip_vloss=p.clip_vloss,
+    )  # fmt: skip
+    out.loss.backward()
+    return out
+
+
+def training_state(
+    policy: nn.Module,
+    optimizer: FlatAdam,
+    reward_scaler: RewardScaler,
+    envs: VecEnv,
+    progress: dict[str, Any],
+) -> dict[str, Any]:
+    """Everything a resumed run needs to continue exactly (see ``restore_training_state``)."""
+    return {
+        "policy": policy.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "reward_scaler": reward_scaler.state_dict(),
+        "envs": envs.state_dict(),
+        "rng": {"torch": torch.get_rng_state(), "numpy": list(np.random.get_state())},
+        "progress": progress,
+    }
+
+
+def restore_training_state(
+    state: dict[str, Any],
+    policy: nn.Module,
+    optimizer: FlatAdam,
+    reward_scaler: RewardScaler,
+    envs: VecEnv,
+) -> dict[str, Any]:
+    """Loads ``training_state``'s output in place; returns its ``progress``."""
+    policy.load_state_dict(state["policy"])
+    optimizer.load_state_dict(state["optimizer"])
+    reward_scaler.load_state_dict(state["reward_scaler"])
+    envs.load_state_dict(state["envs"])
+    torch.set_rng_state(state["rng"]["torch"])
+    np.random.set_state(tuple(state["rng"]["numpy"]))
+    return state["progress"]
+
+
+def make_vec_env(cfg: RunConfig, spec: MethodSpec) -> VecEnv:
+    """The run's envs: ``num_envs`` copies of ``cfg.env`` in ``spec.obs_mode``."""
+    fn = functools.partial(make_env, cfg.env, spec.obs_mode)
+    return VecEnv([fn] * cfg.num_envs, seed=cfg.seed, threads=cfg.env_threads)
+
+
+def env_info_of(envs: VecEnv, env_id: str) -> EnvInfo:
+    morphology = getattr(envs.envs[0].unwrapped, "morphology", None)
+    return EnvInfo(env_id, envs.obs_shape, envs.action_dim, morphology)
+
+
+def build_policy(spec: MethodSpec, info: EnvInfo, model_cfg: Any) -> nn.Module:
+    """``spec.factory(info, model_cfg)``, checked against the ``Policy`` protocol."""
+    if spec.obs_mode == "graph" and info.morphology is None:
+        raise ConfigError(f"method {spec.name!r} needs a robot graph; {info.env_id!r} has none")
+    policy = spec.factory(info, model_cfg)
+    if not isinstance(policy, Policy):
+        raise TypeError(f"method {spec.name!r}: factory returned {type(policy).__name__}")
+    return policy
+
+
+def run_config_dict(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[dict, dict]:
+    """``(config.json content, the part of it that must match on resume)``."""
+    run = to_dict(cfg)
+    model = to_dict(model_cfg)
+    compare = {"run": {k: v for k, v in run.items() if k not in RunConfig.EXECUTION_FIELDS}}
+    compare["model"] = model
+    full = {"run": run, "method": spec.name, "obs_mode": spec.obs_mode, "model": model}
+    return {**full, "code_version": code_version()}, compare
+
+
+def evaluate(
+    policy: nn.Module,
+    env_id: str,
+    obs_mode: str,
+    episodes: int,
+    seed: int = 0,
+    deterministic: bool = True,
+) -> np.ndarray:
+    """Undiscounted returns ``[episodes]``: one episode in each of ``episodes`` batched envs.
+
+    Args:
+        deterministic: Act with the distribution's mean instead of sampling.
+    """
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be positive, got {episodes}")
+    envs = VecEnv([functools.partial(make_env, env_id, obs_mode)] * episodes, seed=seed)
+    obs = torch.from_numpy(envs.reset())
+    returns = np.full(episodes, np.nan)
+    running = np.zeros(episodes)
+    policy.eval()
+    with torch.no_grad():
+        while np.isnan(returns).any():
+            dist = policy.distribution(obs)
+            step = envs.step((dist.mean if deterministic else dist.sample()).numpy())
+            running += step.rewards
+            first_end = (step.terminated | step.truncated) & np.isnan(returns)
+            returns[first_end] = running[first_end]
+    envs.close()
+    return returns

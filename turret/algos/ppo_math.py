@@ -1,0 +1,235 @@
+"""The math of PPO as pure functions of tensors: GAE and the clipped surrogate loss.
+
+Generalised advantage estimation (Schulman et al. 2016) with truncation and termination
+kept apart, as in brax (``training/agents/ppo/losses.py``)::
+
+    delta_t = r_t + gamma * (1 - terminated_t) * V(s_{t+1}) - V(s_t)
+    A_t     = delta_t + gamma * lam * (1 - done_t) * A_{t+1},      A_T = 0
+    R_t     = A_t + V(s_t)
+
+``V(s_{t+1})`` is the value of the observation *after* step ``t``. Where an episode was
+truncated (time limit) at step ``t`` that is the real final observation, not the first
+observation of the next episode, so the cut-off return is bootstrapped; where it
+terminated, ``(1 - terminated_t)`` removes the bootstrap. ``done_t = terminated_t or
+truncated_t`` stops the advantage from leaking across episode boundaries.
+
+The clipped surrogate objective (Schulman et al. 2017), with CleanRL's conventions
+(``cleanrl/ppo_continuous_action.py``)::
+
+    ratio = exp(logp_new - logp_old)
+    L_pi  = mean(max(-A * ratio, -A * clip(ratio, 1 - eps, 1 + eps)))
+    L_V   = 0.5 * mean((V - R)^2)                     (optionally clipped around V_old)
+    loss  = L_pi - ent_coef * mean(H) + vf_coef * L_V
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+
+def compute_gae(
+    rewards: Tensor,
+    values: Tensor,
+    next_values: Tensor,
+    terminated: Tensor,
+    dones: Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[Tensor, Tensor]:
+    """Generalised advantage estimates and value targets over a rollout.
+
+    Args:
+        rewards: ``[T, E]`` reward of step ``t`` (after any scaling).
+        values: ``[T, E]`` ``V(s_t)``, the value of the observation acted on at step ``t``.
+        next_values: ``[T, E]`` ``V(s_{t+1})``, the value of the observation after step
+            ``t``: the real final observation where the episode ended at ``t``.
+        terminated: ``[T, E]`` bool or 0/1: the episode reached a terminal state at ``t``
+            (no bootstrap).
+        dones: ``[T, E]`` bool or 0/1: the episode ended at ``t``, terminated or truncated
+            (the advantage recursion is cut).
+        gamma: Discount factor.
+        lam: GAE lambda.
+
+    Returns:
+        ``(advantages, returns)``, both ``[T, E]`` with the dtype of ``values``;
+        ``returns = advantages + values`` are the value-function targets.
+
+    Shapes:
+        All inputs ``[T, E]``; a rollout of ``T`` steps in ``E`` parallel envs.
+    """
+    if not (rewards.shape == values.shape == next_values.shape == terminated.shape == dones.shape):
+        raise ValueError(
+            "compute_gae needs tensors of one shape [T, E]; got rewards "
+            f"{tuple(rewards.shape)}, values {tuple(values.shape)}, next_values "
+            f"{tuple(next_values.shape)}, terminated {tuple(terminated.shape)}, "
+            f"dones {tuple(dones.shape)}"
+        )
+    not_terminal = 1.0 - terminated.to(values.dtype)
+    not_done = 1.0 - dones.to(values.dtype)
+    deltas = rewards.to(values.dtype) + gamma * not_terminal * next_values - values
+    advantages = torch.empty_like(values)
+    running = torch.zeros_like(values[0])
+    for t in range(values.shape[0] - 1, -1, -1):
+        running = deltas[t] + gamma * lam * not_done[t] * running
+        advantages[t] = running
+    return advantages, advantages + values
+
+
+class PPOLoss(NamedTuple):
+    """The pieces of the PPO loss for one minibatch (all scalar tensors)."""
+
+    loss: Tensor
+    """The total loss to minimise (carries gradients)."""
+    policy_loss: Tensor
+    """Clipped surrogate loss ``L_pi``."""
+    value_loss: Tensor
+    """``0.5 * mean((V - R)^2)``, clipped if requested."""
+    entropy: Tensor
+    """Mean entropy of the action distribution."""
+    approx_kl: Tensor
+    """``mean((ratio - 1) - log ratio)``, an unbiased low-variance KL(old || new) estimate."""
+    clipfrac: Tensor
+    """Fraction of samples whose ratio left ``[1 - clip, 1 + clip]``."""
+
+
+def normalize_advantages(advantages: Tensor, eps: float = 1e-8) -> Tensor:
+    """Standardises ``advantages [B]`` to zero mean and unit std (sample std, as CleanRL)."""
+    if advantages.numel() < 2:
+        return advantages - advantages.mean()
+    return (advantages - advantages.mean()) / (advantages.std() + eps)
+
+
+def ppo_loss(
+    new_logprob: Tensor,
+    old_logprob: Tensor,
+    advantages: Tensor,
+    new_values: Tensor,
+    returns: Tensor,
+    entropy: Tensor,
+    *,
+    clip_coef: float,
+    vf_coef: float,
+    ent_coef: float,
+    norm_adv: bool = True,
+    old_values: Tensor | None = None,
+    clip_vloss: bool = False,
+) -> PPOLoss:
+    """The clipped PPO loss of one minibatch.
+
+    Args:
+        new_logprob: ``[B]`` log-probability of the taken actions under the current policy.
+        old_logprob: ``[B]`` the same under the policy that collected the rollout.
+        advantages: ``[B]`` GAE advantages (normalised here if ``norm_adv``).
+        new_values: ``[B]`` current value predictions.
+        returns: ``[B]`` value targets from ``compute_gae``.
+        entropy: ``[B]`` entropy of the current action distribution.
+        clip_coef: Surrogate clipping range ``eps``.
+        vf_coef: Weight of the value loss.
+        ent_coef: Weight of the entropy bonus.
+        norm_adv: Standardise the advantages within the minibatch.
+        old_values: ``[B]`` values at collection time; needed if ``clip_vloss``.
+        clip_vloss: Clip the value prediction to ``old_values +- clip_coef`` (CleanRL's
+            option; PPO2's value clipping).
+
+    Returns:
+        ``PPOLoss``; ``loss`` carries the gradients, the diagnostics are detached.
+    """
+    logratio = new_logprob - old_logprob
+    ratio = logratio.exp()
+    adv = normalize_advantages(advantages) if norm_adv else advantages
+    policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+    if clip_vloss:
+        if old_values is None:
+            raise ValueError("clip_vloss=True needs old_values")
+        clipped = old_values + (new_values - old_values).clamp(-clip_coef, clip_coef)
+        value_loss = 0.5 * torch.max((new_values - returns) ** 2, (clipped - returns) ** 2).mean()
+    else:
+        value_loss = 0.5 * ((new_values - returns) ** 2).mean()
+    entropy_mean = entropy.mean()
+    loss = policy_loss - ent_coef * entropy_mean + vf_coef * value_loss
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return PPOLoss(
+        loss=loss,
+        policy_loss=policy_loss.detach(),
+        value_loss=value_loss.detach(),
+        entropy=entropy_mean.detach(),
+        approx_kl=approx_kl,
+        clipfrac=clipfrac,
+    )
+
+
+def ppo_loss_grads(
+    new_logprob: Tensor,
+    old_logprob: Tensor,
+    advantages: Tensor,
+    new_values: Tensor,
+    returns: Tensor,
+    entropy: Tensor,
+    *,
+    clip_coef: float,
+    vf_coef: float,
+    ent_coef: float,
+    norm_adv: bool = True,
+    old_values: Tensor | None = None,
+    clip_vloss: bool = False,
+) -> tuple[PPOLoss, Tensor, Tensor, Tensor]:
+    """``ppo_loss`` and its gradients in ``new_logprob``, ``new_values`` and ``entropy``.
+
+    For a policy that backpropagates by hand (the MLP baseline does, to skip autograd's
+    per-operation overhead). The values equal ``ppo_loss``'s and the gradients are the ones
+    autograd computes for it (``tests/test_ppo_math.py`` checks both)::
+
+        dL/dlogp_i = -A_i * ratio_i / B    where the unclipped surrogate is the max, else 0
+        dL/dV_i    = vf_coef * (V_i - R_i) / B      (clipped form: through the larger term)
+        dL/dH_i    = -ent_coef / B
+
+    Args: as ``ppo_loss``.
+
+    Returns:
+        ``(loss pieces, dL/dlogp [B], dL/dV [B], dL/dH [B])``, all without autograd history.
+    """
+    with torch.no_grad():
+        n = new_logprob.shape[0]
+        logratio = new_logprob - old_logprob
+        ratio = logratio.exp()
+        adv = normalize_advantages(advantages) if norm_adv else advantages
+        surrogate = -adv * ratio
+        clipped_surrogate = -adv * ratio.clamp(1 - clip_coef, 1 + clip_coef)
+        policy_loss = torch.max(surrogate, clipped_surrogate).mean()
+        d_logprob = torch.where(surrogate >= clipped_surrogate, surrogate, 0.0) / n
+        error = new_values - returns
+        if clip_vloss:
+            if old_values is None:
+                raise ValueError("clip_vloss=True needs old_values")
+            delta = new_values - old_values
+            clipped_error = old_values + delta.clamp(-clip_coef, clip_coef) - returns
+            use_plain = error.pow(2) >= clipped_error.pow(2)
+            value_loss = 0.5 * torch.where(use_plain, error, clipped_error).pow(2).mean()
+            error = torch.where(use_plain, error, clipped_error * (delta.abs() <= clip_coef))
+        else:
+            value_loss = 0.5 * error.pow(2).mean()
+        d_value = vf_coef * error / n
+        entropy_mean = entropy.mean()
+        d_entropy = torch.full_like(entropy, -ent_coef / n)
+        out = PPOLoss(
+            loss=policy_loss - ent_coef * entropy_mean + vf_coef * value_loss,
+            policy_loss=policy_loss,
+            value_loss=value_loss,
+            entropy=entropy_mean,
+            approx_kl=((ratio - 1) - logratio).mean(),
+            clipfrac=((ratio - 1.0).abs() > clip_coef).float().mean(),
+        )
+    return out, d_logprob, d_value, d_entropy
+
+
+def explained_variance(predictions: Tensor, targets: Tensor) -> float:
+    """``1 - Var[targets - predictions] / Var[targets]``; NaN if the targets are constant."""
+    var = targets.var()
+    if var == 0:
+        return float("nan")
+    return float(1.0 - (targets - predictions).var() / var)

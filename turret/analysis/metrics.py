@@ -1,0 +1,103 @@
+"""Summary metrics of learning curves, rliable-style: small functions over arrays.
+
+A *curve* is a run's ``(global_step [U], episodic_return [U])`` from its ``metrics.csv``
+(rows with no finished episode are NaN and skipped). Metrics are per run; aggregation over
+seeds is the mean with a percentile-bootstrap confidence interval.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+RETURN_KEY = "charts/episodic_return"
+
+
+def read_curve(run_dir: str | Path, key: str = RETURN_KEY) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps [U], values [U])`` of a run's ``metrics.csv``, NaN rows dropped."""
+    path = Path(run_dir) / "metrics.csv"
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    steps = np.array([float(r["global_step"]) for r in rows])
+    values = np.array([float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows])
+    keep = np.isfinite(values)
+    return steps[keep], values[keep]
+
+
+def jumpstart(steps: np.ndarray, values: np.ndarray, fraction: float = 0.05) -> float:
+    """Mean return over the first ``fraction`` of the run's steps (at least one point)."""
+    if len(values) == 0:
+        return float("nan")
+    cutoff = steps[0] + fraction * (steps[-1] - steps[0])
+    return float(values[steps <= max(cutoff, steps[0])].mean())
+
+
+def area_under_curve(
+    steps: np.ndarray, values: np.ndarray, total_steps: float | None = None
+) -> float:
+    """Trapezoidal area under return-vs-steps, divided by the span: the mean return over
+    training (comparable across budgets). ``total_steps`` fixes the span's end."""
+    if len(values) == 0:
+        return float("nan")
+    if len(values) == 1:
+        return float(values[0])
+    end = steps[-1] if total_steps is None else min(total_steps, steps[-1])
+    keep = steps <= end
+    s, v = steps[keep], values[keep]
+    area = float(np.sum((s[1:] - s[:-1]) * (v[1:] + v[:-1]) / 2.0))
+    return area / float(s[-1] - s[0])
+
+
+def final_return(steps: np.ndarray, values: np.ndarray, fraction: float = 0.1) -> float:
+    """Mean return over the last ``fraction`` of the run's steps (at least one point)."""
+    if len(values) == 0:
+        return float("nan")
+    cutoff = steps[-1] - fraction * (steps[-1] - steps[0])
+    return float(values[steps >= min(cutoff, steps[-1])].mean())
+
+
+def bootstrap_ci(
+    values: np.ndarray, confidence: float = 0.95, reps: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile-bootstrap confidence interval of the mean of ``values [R]``."""
+    values = np.asarray(values, dtype=float)
+    values = values[np.isfinite(values)]
+    if len(values) == 0:
+        return float("nan"), float("nan")
+    if len(values) == 1:
+        return float(values[0]), float(values[0])
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), size=(reps, len(values)))].mean(1)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def on_grid(curves: list[tuple[np.ndarray, np.ndarray]], grid: np.ndarray) -> np.ndarray:
+    """``[R, G]``: each run's curve linearly interpolated onto ``grid`` (NaN outside it)."""
+    out = np.full((len(curves), len(grid)), np.nan)
+    for r, (s, v) in enumerate(curves):
+        if len(s):
+            inside = (grid >= s[0]) & (grid <= s[-1])
+            out[r, inside] = np.interp(grid[inside], s, v)
+    return out
+
+
+def summarize(run_dirs: list[str | Path], total_steps: float | None = None) -> dict[str, float]:
+    """Per-method summary over seeds: mean, std and 95% CI of jumpstart, AUC, final return."""
+    curves = [read_curve(d) for d in run_dirs]
+    table: dict[str, float] = {"runs": float(len(curves))}
+    for name, fn in (
+        ("jumpstart", lambda s, v: jumpstart(s, v)),
+        ("auc", lambda s, v: area_under_curve(s, v, total_steps)),
+        ("final", lambda s, v: final_return(s, v)),
+    ):
+        vals = np.array([fn(s, v) for s, v in curves])
+        lo, hi = bootstrap_ci(vals)
+        table[f"{name}_mean"] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+        table[f"{name}_std"] = float(np.nanstd(vals)) if np.isfinite(vals).any() else float("nan")
+        table[f"{name}_ci_low"], table[f"{name}_ci_high"] = lo, hi
+    table["steps"] = float(min((s[-1] for s, _ in curves if len(s)), default=0.0))
+    return table

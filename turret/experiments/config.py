@@ -1,0 +1,200 @@
+"""Run configuration: frozen dataclasses whose field docstrings are the ``--help`` text.
+
+``PPOConfig`` holds the algorithm's hyperparameters with SPEC §5's defaults; ``RunConfig``
+the experiment (env, method, budget, seed, run directory). Derived sizes are properties,
+never stored. ``to_dict`` / ``from_dict`` give the JSON form written to ``config.json``
+and checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from turret.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (SPEC §5; CleanRL's ``ppo_continuous_action`` defaults)."""
+
+    steps_per_update: int = 2048
+    """Environment steps collected per update, summed over all parallel envs."""
+    learning_rate: float = 3e-4
+    """Adam step size at the start of training."""
+    anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over training."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    update_epochs: int = 10
+    """Passes over each rollout."""
+    num_minibatches: int = 32
+    """Minibatches per pass (minibatch size = steps_per_update / num_minibatches)."""
+    clip_coef: float = 0.2
+    """Surrogate clipping range."""
+    clip_vloss: bool = False
+    """Clip the value loss around the old values (PPO2/CleanRL option; SB3's default is off)."""
+    ent_coef: float = 0.0
+    """Entropy bonus weight."""
+    vf_coef: float = 0.5
+    """Value loss weight (the value loss is 0.5 * MSE, as in CleanRL)."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clipping."""
+    norm_adv: bool = True
+    """Standardise advantages within each minibatch."""
+    target_kl: float | None = None
+    """Stop an update's epochs early once approx_kl exceeds this (None: never)."""
+    adam_eps: float = 1e-5
+    """Adam epsilon."""
+    norm_obs: bool = True
+    """Update the policy's observation normaliser from each rollout."""
+    norm_reward: bool = True
+    """Divide rewards by the running std of the discounted return."""
+    reward_clip: float = 10.0
+    """Scaled rewards are clipped to [-reward_clip, reward_clip]."""
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.steps_per_update // self.num_minibatches
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """One training run: ``turret train --env ENV --method METHOD ...``."""
+
+    env: str = "Hopper"
+    """Env id: a robot name (Hopper, Centipede-8, ...), a registered gymnasium id or an MJCF path."""
+    method: str = "ppo"
+    """Training method (see ``turret.algos.policy.list_methods``)."""
+    total_timesteps: int = 1_000_000
+    """Environment steps to train for (rounded up to whole updates)."""
+    seed: int = 1
+    """Seed of torch, the environments and everything else random."""
+    num_envs: int = 16
+    """Environments stepped in parallel (in this process, as one batch)."""
+    run_dir: Path | None = None
+    """Run directory (default: runs/ENV__METHOD__sSEED)."""
+    resume: bool = False
+    """Continue the run in --run-dir from its last checkpoint."""
+    checkpoint_every: int = 10
+    """Write a checkpoint every this many updates (and always after the last)."""
+    env_threads: int = 0
+    """Threads stepping the envs; 0 = measure 1 vs several at the start and keep the faster
+    (MuJoCo releases the GIL in mj_step, which pays for heavy robots). Never changes results."""
+    torch_threads: int = 1
+    """torch intra-op threads (1 is fastest for small networks on few cores)."""
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    """PPO hyperparameters."""
+
+    #: Fields that change how a run executes but not its results; ``--resume`` may differ.
+    EXECUTION_FIELDS: typing.ClassVar[tuple[str, ...]] = (
+        "run_dir",
+        "resume",
+        "checkpoint_every",
+        "env_threads",
+    )
+
+    @property
+    def steps_per_env(self) -> int:
+        """Rollout length ``T`` of each env per update."""
+        return self.ppo.steps_per_update // self.num_envs
+
+    @property
+    def num_updates(self) -> int:
+        return math.ceil(self.total_timesteps / self.ppo.steps_per_update)
+
+    @property
+    def resolved_run_dir(self) -> Path:
+        if self.run_dir is not None:
+            return Path(self.run_dir)
+        safe_env = self.env.replace("/", "_").replace("\\", "_")
+        return Path("runs") / f"{safe_env}__{self.method}__s{self.seed}"
+
+
+def validate(cfg: RunConfig) -> None:
+    """Raises ``ConfigError`` naming the first invalid value and how to fix it."""
+    p = cfg.ppo
+    positive = {
+        "total_timesteps": cfg.total_timesteps,
+        "num_envs": cfg.num_envs,
+        "checkpoint_every": cfg.checkpoint_every,
+        "torch_threads": cfg.torch_threads,
+        "ppo.steps_per_update": p.steps_per_update,
+        "ppo.update_epochs": p.update_epochs,
+        "ppo.num_minibatches": p.num_minibatches,
+        "ppo.learning_rate": p.learning_rate,
+    }
+    for name, value in positive.items():
+        if not value > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if cfg.env_threads < 0:
+        raise ConfigError(f"--env-threads must be >= 0 (0 = automatic), got {cfg.env_threads}")
+    if p.steps_per_update % cfg.num_envs:
+        raise ConfigError(
+            f"--ppo.steps-per-update ({p.steps_per_update}) must be a multiple of --num-envs "
+            f"({cfg.num_envs}); e.g. use --num-envs 8 or 16 with 2048"
+        )
+    if p.steps_per_update % p.num_minibatches:
+        raise ConfigError(
+            f"--ppo.steps-per-update ({p.steps_per_update}) must be a multiple of "
+            f"--ppo.num-minibatches ({p.num_minibatches})"
+        )
+    if not (0 < p.gamma <= 1 and 0 <= p.gae_lambda <= 1):
+        raise ConfigError(
+            f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1; got {p.gamma}, {p.gae_lambda}"
+        )
+    if not p.clip_coef > 0 or p.max_grad_norm <= 0:
+        raise ConfigError("--ppo.clip-coef and --ppo.max-grad-norm must be positive")
+
+
+def to_dict(obj: Any) -> Any:
+    """JSON form of a (nested) config dataclass: paths as strings, tuples as lists."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def _convert(tp: Any, value: Any) -> Any:
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(args[0], value) if len(args) == 1 else value
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value)
+    if tp is Path:
+        return Path(value)
+    if origin is tuple and isinstance(value, list):
+        args = typing.get_args(tp)
+        inner = args[0] if args else Any
+        return tuple(_convert(inner, v) for v in value)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Rebuilds a config dataclass from ``to_dict``'s output.
+
+    Raises:
+        ConfigError: a key is not a field of ``cls``.
+    """
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{cls.__name__} has no field(s) {unknown}; known: {sorted(names)}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _convert(hints[k], v) for k, v in data.items()})

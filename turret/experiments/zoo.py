@@ -1,0 +1,74 @@
+"""The zoo: small trained source policies shipped inside the package (``turret/zoo``).
+
+Each entry is a folder named after its robot holding ``model.safetensors`` + ``model.json``
+(the policy, its normaliser and config, as every run writes them), ``metrics.csv`` (its
+learning curve) and ``zoo.json`` (how it was trained and where it got). Transfer takes
+an entry by name: ``turret transfer --source Centipede-4 ...``.
+
+Refresh an entry from a finished (or partly trained) run directory:
+
+    python -m turret.experiments.zoo RUN_DIR NAME
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from turret.analysis.metrics import final_return, read_curve
+from turret.errors import CheckpointError
+
+ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
+_FILES = ("model.safetensors", "model.json", "metrics.csv")
+
+
+def list_zoo() -> list[dict[str, Any]]:
+    """One dict per shipped policy (name, env, method, steps, final return, command)."""
+    if not ZOO_DIR.is_dir():
+        return []
+    return [
+        json.loads((d / "zoo.json").read_text())
+        for d in sorted(ZOO_DIR.iterdir())
+        if (d / "zoo.json").is_file()
+    ]
+
+
+def export_run(run_dir: str | Path, name: str) -> Path:
+    """Copies a run's policy and learning curve into the zoo as ``name``."""
+    run_dir = Path(run_dir)
+    missing = [f for f in _FILES if not (run_dir / f).is_file()]
+    if missing:
+        raise CheckpointError(f"{run_dir} lacks {missing}; is it a turret run directory?")
+    meta = json.loads((run_dir / "model.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())
+    steps, returns = read_curve(run_dir)
+    dest = ZOO_DIR / name
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in _FILES:
+        shutil.copy2(run_dir / f, dest / f)
+    run = config.get("run", config)
+    entry = {
+        "name": name,
+        "env": meta["env"]["env_id"],
+        "method": meta["method"],
+        "steps": int(meta.get("global_step", steps[-1] if len(steps) else 0)),
+        "planned_steps": int(run.get("total_timesteps", 0)),
+        "final_return": round(final_return(steps, returns), 1),
+        "command": (
+            f"turret train --env {run.get('env')} --method {run.get('method')} "
+            f"--total-timesteps {run.get('total_timesteps')} --seed {run.get('seed')} "
+            f"--num-envs {run.get('num_envs')}"
+        ),
+        "code_version": meta.get("code_version"),
+    }
+    (dest / "zoo.json").write_text(json.dumps(entry, indent=2) + "\n")
+    return dest
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        sys.exit("usage: python -m turret.experiments.zoo RUN_DIR NAME")
+    print(export_run(sys.argv[1], sys.argv[2]))

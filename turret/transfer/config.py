@@ -1,0 +1,53 @@
+"""Configuration of TURRET's adaptive policy transfer (SPEC §4)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from turret.errors import ConfigError
+from turret.nn.structured import StructuredConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferConfig:
+    """The ``turret-transfer`` method: a target structured policy plus frozen sources."""
+
+    sources: tuple[str, ...] = ()
+    """Source policies: run directories of ``turret train --method turret`` or zoo names
+    (``turret zoo``). Any number >= 1, of any robots."""
+    weighting: Literal["distance", "performance"] = "distance"
+    """``distance``: TURRET's per-state omega from embedding distances. ``performance``:
+    the "w/o distance" ablation, omega from each source's mean return on the target."""
+    p_start: float = 0.0
+    """Target independence p at the start of training."""
+    p_ramp_fraction: float = 0.5
+    """Fraction of training over which p rises linearly to 1; afterwards the sources are
+    no longer evaluated and the policy is the plain target network."""
+    eps: float = 1e-8
+    """Added to squared embedding distances before inverting them."""
+    perf_episodes: int = 1
+    """``performance`` weighting: episodes per source per update."""
+    perf_max_steps: int = 200
+    """``performance`` weighting: step cap of each of those episodes."""
+    perf_temperature: float = 1.0
+    """``performance`` weighting: softmax temperature over standardised mean returns."""
+    target: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """The target's structured network (``propagation="mean"``: "w/o attention")."""
+
+    def __post_init__(self) -> None:
+        if not self.sources:
+            raise ConfigError(
+                "transfer needs at least one source: pass --source RUN_DIR or --source "
+                "ZOO_NAME (see `turret zoo`)."
+            )
+        if self.weighting not in ("distance", "performance"):
+            raise ConfigError(
+                f"weighting must be 'distance' or 'performance', got {self.weighting!r}"
+            )
+        if not 0.0 <= self.p_start <= 1.0:
+            raise ConfigError(f"p_start must be in [0, 1], got {self.p_start}")
+        if not 0.0 <= self.p_ramp_fraction <= 1.0:
+            raise ConfigError(f"p_ramp_fraction must be in [0, 1], got {self.p_ramp_fraction}")
+        if self.eps <= 0 or self.perf_episodes < 1 or self.perf_max_steps < 1:
+            raise ConfigError("eps, perf_episodes and perf_max_steps must be positive")

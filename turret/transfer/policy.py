@@ -1,0 +1,234 @@
+"""TURRET's adaptive multi-source policy transfer (method ``turret-transfer``, SPEC §4).
+
+The target robot's policy is a ``TurretPolicy`` trained with PPO. N frozen source
+``TurretPolicy``s, trained on other robots, read the *target's* graph (each through its own
+normaliser) and give their state embeddings ``s_emb_i`` and their own ``F_out`` / value-head
+pre-activations ``z_i^j``. Per state,
+
+    omega = softmax(1 / (||s_emb - s_emb_i||^2 + eps))            (the target's actor G)
+    z^j  <- p * z^j + (1 - p) * sum_i omega_i z_i^j                every hidden layer j
+
+in the target's ``F_out`` and in its value head; output layers stay the target's own. ``p``
+rises linearly from ``p_start`` to 1 over the first ``p_ramp_fraction`` of training; at
+``p = 1`` the policy is exactly the target network and the sources are no longer run.
+
+Choices the paper leaves open: ``omega`` is a measurement, so it is detached (the target's
+``G`` is not trained through the weights); the value head mixes with the same ``omega`` as
+the policy (one weight per state, the quantity ``turret omega`` plots), using each source's
+own critic pre-activations. The sources' outputs for a rollout batch are computed once and
+cached for the PPO epochs (``rollout_aux``): they are fixed functions of the observation.
+
+Ablations: ``weighting="performance"`` (paper's *w/o distance*) replaces omega with a
+state-independent softmax over each source's mean return on the target (measured by
+rolling out the target with only that source's lateral input, as CAT does);
+``propagation="mean"`` in the target config (*w/o attention*) swaps GAT for mean
+aggregation in the target.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.distributions import Normal
+
+from turret.nn.structured import TurretPolicy, adjacency_tensor, graph_bias
+from turret.transfer.config import TransferConfig
+from turret.transfer.weights import (
+    entropy,
+    lateral_mix,
+    p_schedule,
+    performance_weights,
+    transfer_weights,
+)
+
+log = logging.getLogger(__name__)
+_LOG_2PI = float(np.log(2 * np.pi))
+
+
+class TransferPolicy(nn.Module):
+    """A target ``TurretPolicy`` with lateral connections from frozen sources (``Policy``).
+
+    Args:
+        target: The target robot's policy (trained).
+        sources: Frozen source policies (any robots); their ``F_out`` and value-head hidden
+            widths and ``s_emb`` width must equal the target's (checked by the factory).
+        source_names: One label per source, for metrics and plots.
+        cfg: Transfer settings (schedule, weighting).
+        env_id: The target env id (used only by the performance weighting's rollouts).
+
+    Shapes: raw observations ``[B, N, F]`` of the target robot.
+    """
+
+    def __init__(
+        self,
+        target: TurretPolicy,
+        sources: list[TurretPolicy],
+        source_names: list[str],
+        cfg: TransferConfig,
+        env_id: str,
+    ):
+        super().__init__()
+        self.target = target
+        self.sources = nn.ModuleList(sources)
+        for param in self.sources.parameters():
+            param.requires_grad_(False)
+        self.sources.eval()
+        self.source_names = list(source_names)
+        self.cfg = cfg
+        self.env_id = env_id
+        self.obs_normalizer = target.obs_normalizer
+        bias = graph_bias(adjacency_tensor(target.morphology))
+        self.register_buffer("bias", bias, persistent=False)
+        # Saved so that a resumed run continues exactly (p and the ablation's weights).
+        self.register_buffer("p", torch.tensor(float(cfg.p_start)))
+        self.register_buffer("perf_omega", torch.full((len(sources),), 1.0 / len(sources)))
+        self.register_buffer("perf_evaluations", torch.tensor(0, dtype=torch.int64))
+        self._eval_env = None
+        self._omega_sum = torch.zeros(len(sources), dtype=torch.float64)
+        self._entropy_sum, self._omega_count = 0.0, 0
+
+    # ------------------------------------------------------------------ schedule
+    @property
+    def independent(self) -> bool:
+        """True once ``p = 1``: the policy is the plain target network."""
+        return float(self.p) >= 1.0
+
+    def set_training_progress(self, fraction: float) -> None:
+        """PPO hook, called before each update with the fraction of training done."""
+        self.p.fill_(p_schedule(fraction, 1.0, self.cfg.p_start, self.cfg.p_ramp_fraction))
+        if self.cfg.weighting == "performance" and not self.independent:
+            self._measure_source_performance()
+
+    def training_metrics(self) -> dict[str, float]:
+        """PPO hook: p, each source's mean omega and omega's entropy over the last rollout."""
+        row = {"transfer/p": float(self.p)}
+        n = max(self._omega_count, 1)
+        for i, name in enumerate(self.source_names):
+            value = float(self._omega_sum[i] / n) if self._omega_count else float("nan")
+            row[f"transfer/omega_{i}_{name}"] = value
+        row["transfer/omega_entropy"] = self._entropy_sum / n if self._omega_count else float("nan")
+        self._omega_sum.zero_()
+        self._entropy_sum, self._omega_count = 0.0, 0
+        return row
+
+    # ------------------------------------------------------------------ sources
+    @torch.no_grad()
+    def source_outputs(self, obs: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        """Every source on the target's graph, each through its own normaliser.
+
+        Returns:
+            ``s_emb_i [S, B, D]``, the actor pre-activations ``[S, B, H_j]`` per hidden
+            layer ``j`` of ``F_out``, and the value head's likewise.
+        """
+        embs, actor_z, critic_z = [], [], []
+        for src in self.sources:
+            x = src.normalize(obs)
+            a = src.actor.run(x, self.bias)
+            embs.append(a.s_emb)
+            actor_z.append(a.hidden)
+            critic_z.append(src.critic.hidden_preactivations(src.critic.embed(x, self.bias)))
+        stack = lambda zs: [torch.stack(layer) for layer in zip(*zs, strict=True)]  # noqa: E731
+        return torch.stack(embs), stack(actor_z), stack(critic_z)
+
+    def rollout_aux(self, obs: Tensor) -> Tensor | None:
+        """PPO hook: the sources' outputs for a rollout batch, flat ``[B, K]`` (None at p=1)."""
+        if self.independent:
+            return None
+        embs, actor_z, critic_z = self.source_outputs(obs)
+        parts = [embs, *actor_z, *critic_z]  # each [S, B, w]
+        return torch.cat([t.transpose(0, 1).reshape(obs.shape[0], -1) for t in parts], dim=1)
+
+    def _unpack_aux(self, aux: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        S, B = len(self.sources), aux.shape[0]
+        widths = [
+            self.target.cfg.s_emb_dim,
+            *self.target.cfg.out_hidden,
+            *self.target.cfg.out_hidden,
+        ]
+        chunks = aux.split([S * w for w in widths], dim=1)
+        parts = [c.reshape(B, S, w).transpose(0, 1) for c, w in zip(chunks, widths, strict=True)]
+        J = len(self.target.cfg.out_hidden)
+        return parts[0], parts[1 : 1 + J], parts[1 + J :]
+
+    # ------------------------------------------------------------------ mixing
+    def _omega(self, s_emb: Tensor, s_emb_sources: Tensor) -> Tensor:
+        if self.cfg.weighting == "performance":
+            return self.perf_omega.expand(s_emb.shape[0], -1)
+        return transfer_weights(s_emb.detach(), s_emb_sources, self.cfg.eps)
+
+    def mixed_outputs(
+        self, obs: Tensor, aux: Tensor | None = None, omega: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(action mean [B, A], value [B], omega [B, S])`` with lateral mixing.
+
+        ``omega`` overrides the weights (the performance ablation's one-hot rollouts).
+        """
+        p = float(self.p)
+        embs, actor_z, critic_z = self.source_outputs(obs) if aux is None else self._unpack_aux(aux)
+        x = self.target.normalize(obs)
+        s_emb = self.target.actor.embed(x, self.bias)
+        omega = self._omega(s_emb, embs) if omega is None else omega
+        mean = self.target.actor.head(s_emb, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
+        s_val = self.target.critic.embed(x, self.bias)
+        value = self.target.critic.head(s_val, lambda j, z: lateral_mix(z, critic_z[j], omega, p))
+        return mean, value.squeeze(-1), omega
+
+    def distribution(self, obs: Tensor) -> Normal:
+        if self.independent:
+            return self.target.distribution(obs)
+        mean, _, omega = self.mixed_outputs(obs)
+        if not self.training:  # rollout statistics for training_metrics
+            self._omega_sum += omega.detach().sum(0).double()
+            self._entropy_sum += float(entropy(omega.detach()).sum())
+            self._omega_count += omega.shape[0]
+        return Normal(mean, self.target.log_std.exp().expand_as(mean))
+
+    def value(self, obs: Tensor) -> Tensor:
+        if self.independent:
+            return self.target.value(obs)
+        return self.mixed_outputs(obs)[1]
+
+    def evaluate_actions(
+        self, obs: Tensor, actions: Tensor, aux: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(log_prob, entropy, value)`` ``[B]`` each; ``aux`` from ``rollout_aux``."""
+        if self.independent:
+            return self.target.evaluate_actions(obs, actions)
+        mean, value, _ = self.mixed_outputs(obs, aux)
+        log_std = self.target.log_std
+        z = (actions - mean) * torch.exp(-log_std)
+        log_prob = -0.5 * z.pow(2).sum(-1) - (log_std.sum() + 0.5 * _LOG_2PI * log_std.numel())
+        ent = (0.5 + 0.5 * _LOG_2PI + log_std).sum().expand(obs.shape[0])
+        return log_prob, ent, value
+
+    # ------------------------------------------------------------------ w/o distance
+    @torch.no_grad()
+    def _measure_source_performance(self) -> None:
+        """Sets ``perf_omega`` from each source's return when the target hears only it."""
+        import turret
+
+        if self._eval_env is None:
+            self._eval_env = turret.make(self.env_id, obs_mode="graph")
+        returns = []
+        S = len(self.sources)
+        for i in range(S):
+            one_hot = torch.zeros(1, S)
+            one_hot[0, i] = 1.0
+            total = 0.0
+            for e in range(self.cfg.perf_episodes):
+                seed = int(self.perf_evaluations) * 1000 + i * self.cfg.perf_episodes + e
+                obs, _ = self._eval_env.reset(seed=seed)
+                for _ in range(self.cfg.perf_max_steps):
+                    x = torch.from_numpy(obs).unsqueeze(0)
+                    mean, _, _ = self.mixed_outputs(x, omega=one_hot)
+                    obs, r, term, trunc, _ = self._eval_env.step(mean[0].numpy())
+                    total += float(r)
+                    if term or trunc:
+                        break
+            returns.append(total / self.cfg.perf_episodes)
+        self.perf_omega.copy_(performance_weights(torch.tensor(returns), self.cfg.perf_temperature))
+        self.perf_evaluations += 1
+        log.debug("source returns on the target %s -> omega %s", returns, self.perf_omega.tolist())

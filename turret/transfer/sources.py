@@ -1,0 +1,92 @@
+"""Loading and checking source policies, and the ``turret-transfer`` method's factory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from turret.algos.policy import EnvInfo, MethodSpec, register_method
+from turret.errors import CheckpointError
+from turret.experiments.zoo import ZOO_DIR
+from turret.nn.structured import TurretPolicy, make_turret_policy
+from turret.transfer.config import TransferConfig
+from turret.transfer.policy import TransferPolicy
+
+
+def resolve_source(source: str) -> Path:
+    """A source's directory: a run directory, or a shipped zoo policy by name.
+
+    Raises:
+        CheckpointError: neither exists.
+    """
+    path = Path(source)
+    if path.is_dir():
+        return path
+    if (ZOO_DIR / source).is_dir():
+        return ZOO_DIR / source
+    zoo = sorted(p.name for p in ZOO_DIR.iterdir() if p.is_dir()) if ZOO_DIR.is_dir() else []
+    raise CheckpointError(
+        f"source {source!r} is neither a run directory nor a zoo policy; pass the run "
+        f"directory of a `turret train --method turret` run or one of: {', '.join(zoo) or '(none)'}."
+    )
+
+
+def load_source(source: str) -> tuple[TurretPolicy, dict]:
+    """Loads a frozen structured source policy; returns ``(policy, meta)``.
+
+    Raises:
+        CheckpointError: missing or corrupt checkpoint, or not a structured policy.
+    """
+    from turret.experiments.checkpoint import load_policy
+
+    path = resolve_source(source)
+    policy, meta = load_policy(path)
+    if not isinstance(policy, TurretPolicy):
+        raise CheckpointError(
+            f"source {source!r} is a {meta.get('method')!r} policy; transfer needs structured "
+            "sources trained with `turret train --method turret` (an MLP cannot read another "
+            "robot's graph)."
+        )
+    return policy, meta
+
+
+def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> None:
+    """SPEC §4: lateral mixing needs equal hidden widths and a shared embedding width."""
+    t, s = target.cfg, source.cfg
+    problems = []
+    if tuple(s.out_hidden) != tuple(t.out_hidden):
+        problems.append(
+            f"F_out / value-head hidden widths {tuple(s.out_hidden)} != target's {tuple(t.out_hidden)}"
+        )
+    if s.s_emb_dim != t.s_emb_dim:
+        problems.append(f"s_emb width {s.s_emb_dim} != target's {t.s_emb_dim}")
+    if source.morphology.feature_dim != target.morphology.feature_dim:
+        problems.append("node feature width differs")
+    if problems:
+        raise CheckpointError(
+            f"source {name!r} cannot be mixed into the target: {'; '.join(problems)}. Train the "
+            "target with the same --model.out-hidden / --model.s-emb-dim as the sources, or "
+            "pick sources with matching sizes."
+        )
+
+
+def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPolicy:
+    """Factory of ``turret-transfer``: the target network plus its loaded, checked sources."""
+    target = make_turret_policy(env_info, cfg.target)
+    sources, names = [], []
+    for src in cfg.sources:
+        policy, meta = load_source(src)
+        check_compatible(target, policy, src)
+        sources.append(policy)
+        names.append(meta["env"]["env_id"])
+    return TransferPolicy(target, sources, names, cfg, env_info.env_id)
+
+
+register_method(
+    MethodSpec(
+        name="turret-transfer",
+        obs_mode="graph",
+        config_cls=TransferConfig,
+        factory=make_transfer_policy,
+        description="TURRET adaptive multi-source transfer from frozen structured sources",
+    )
+)

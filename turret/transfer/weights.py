@@ -1,0 +1,102 @@
+"""The math of TURRET's adaptive policy transfer (paper §"Adaptive Policy Transfer", SPEC §4).
+
+Pure functions of tensors:
+
+    omega_i   = softmax_i( 1 / (||s_emb - s_emb_i||^2 + eps) )          transfer_weights
+    z^j      <- p * z^j + (1 - p) * sum_i omega_i * z_i^j                lateral_mix
+    p(t)      = p_start + (1 - p_start) * min(1, t / (ramp * T))          p_schedule
+
+and the "w/o distance" ablation's weights, a softmax over each source's average return
+on the target (CAT, You et al. 2022), standardised so that the weights do not depend on
+the reward scale (``performance_weights``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def transfer_weights(s_emb: Tensor, s_emb_sources: Tensor, eps: float = 1e-8) -> Tensor:
+    """Per-state source weights from embedding distances.
+
+    Args:
+        s_emb: Target embeddings ``[B, D]``.
+        s_emb_sources: Each source's embedding of the same states ``[S, B, D]``.
+        eps: Keeps ``1 / d^2`` finite when a source's embedding equals the target's.
+
+    Returns:
+        ``omega [B, S]``: non-negative, sums to 1 over sources; the nearest source gets the
+        largest weight.
+    """
+    if s_emb_sources.dim() != 3 or s_emb_sources.shape[1:] != s_emb.shape:
+        raise ValueError(
+            f"s_emb_sources must be [S, B, D] with [B, D] = {tuple(s_emb.shape)}, got "
+            f"{tuple(s_emb_sources.shape)}"
+        )
+    sq_dist = (s_emb.unsqueeze(0) - s_emb_sources).pow(2).sum(-1)  # [S, B]
+    return torch.softmax(1.0 / (sq_dist + eps), dim=0).transpose(0, 1)
+
+
+def lateral_mix(z: Tensor, z_sources: Tensor, omega: Tensor, p: float) -> Tensor:
+    """Mixes one hidden layer's pre-activations with the sources'.
+
+    Args:
+        z: Target pre-activation ``z^j [B, H]``.
+        z_sources: Sources' own pre-activations ``z_i^j`` ``[S, B, H]``.
+        omega: Source weights ``[B, S]`` (rows sum to 1).
+        p: Independence of the target, in ``[0, 1]``; ``p = 1`` returns ``z`` itself.
+
+    Returns:
+        ``p * z + (1 - p) * sum_i omega_i z_i^j``, ``[B, H]``.
+    """
+    if p >= 1.0:
+        return z
+    mixed = torch.einsum("bs,sbh->bh", omega, z_sources)
+    return p * z + (1.0 - p) * mixed
+
+
+def p_schedule(
+    step: int, total_steps: int, p_start: float = 0.0, ramp_fraction: float = 0.5
+) -> float:
+    """The target's independence ``p`` after ``step`` of ``total_steps`` environment steps.
+
+    Linear from ``p_start`` to 1 over the first ``ramp_fraction`` of training, then 1, at
+    which point the sources are no longer evaluated (SPEC §4). ``ramp_fraction = 0`` gives
+    ``p = 1`` from the start (no transfer).
+    """
+    if ramp_fraction <= 0.0:
+        return 1.0
+    frac = min(1.0, max(0.0, step / (ramp_fraction * total_steps)))
+    return p_start + (1.0 - p_start) * frac
+
+
+def performance_weights(mean_returns: Tensor, temperature: float = 1.0) -> Tensor:
+    """The "w/o distance" ablation: one weight per source from its return on the target.
+
+    Args:
+        mean_returns: ``[S]`` average episodic return of the target when it listens only
+            to source ``i``.
+        temperature: Softmax temperature over the *standardised* returns (z-scores), so a
+            reward scale change does not turn the weights one-hot.
+
+    Returns:
+        ``omega [S]``, summing to 1; uniform when all returns are equal.
+    """
+    r = mean_returns.to(torch.float64)
+    if r.numel() == 1:
+        return torch.ones(1, dtype=mean_returns.dtype)
+    std = r.std(unbiased=False)
+    z = (r - r.mean()) / std if std > 0 else torch.zeros_like(r)
+    return torch.softmax(z / temperature, dim=0).to(mean_returns.dtype)
+
+
+def entropy(omega: Tensor) -> Tensor:
+    """Entropy (nats) of weight rows ``[..., S]``; ``log S`` is uniform, 0 is one-hot."""
+    return -(omega * torch.log(omega.clamp_min(1e-12))).sum(-1)
+
+
+def max_entropy(num_sources: int) -> float:
+    return math.log(num_sources)
