@@ -19,53 +19,135 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Annotated, Any, Union
+from typing import Annotated, Any, Literal, Union
 
 import tyro
 
-from turret.errors import TurretError
-from turret.experiments.config import RunConfig
+from turret.errors import ConfigError, TurretError
+from turret.experiments.config import PPOConfig, RunConfig
+from turret.experiments.demo import DemoConfig
+from turret.nn.structured import StructuredConfig
 
 
-def train_command(cfg: RunConfig) -> None:
-    """Train a policy with PPO; writes config, metrics, TensorBoard events and checkpoints."""
-    from tqdm import tqdm
+@dataclasses.dataclass(frozen=True)
+class TrainCommand:
+    """``turret train --env ENV --method METHOD ...``."""
 
-    from turret.algos.ppo import train
+    run: Annotated[RunConfig, tyro.conf.arg(name="")]
+    model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """Structured network of method ``turret`` (``--propagation mean``: "w/o attention")."""
 
-    bars: list[tqdm] = []  # created at the first update, so errors print without a bar
-    recent: list[float] = []
 
-    def progress(row: dict[str, Any]) -> None:
-        if not bars:
-            total = cfg.num_updates * cfg.ppo.steps_per_update
-            bars.append(
-                tqdm(total=total, initial=row["global_step"], unit="step", dynamic_ncols=True)
-            )
-        bar = bars[0]
+def _model_config(method: str, model: StructuredConfig) -> Any:
+    from turret.algos.policy import get_method
+
+    spec = get_method(method)
+    if spec.config_cls is StructuredConfig:
+        return model
+    if model != StructuredConfig():
+        raise ConfigError(
+            f"--model.* / --propagation configure structured networks; method {method!r} "
+            "does not use them (its network is fixed)."
+        )
+    return None
+
+
+class _Progress:
+    """A tqdm bar over env steps with steps/s and the mean of the last 10 returns."""
+
+    def __init__(self, total: int, desc: str | None = None):
+        self.total, self.desc = total, desc
+        self.bar = None
+        self.recent: list[float] = []
+
+    def __call__(self, row: dict[str, Any]) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:  # created at the first update, so errors print without a bar
+            self.bar = tqdm(
+                total=self.total, initial=row["global_step"], unit="step", desc=self.desc,
+                dynamic_ncols=True,
+            )  # fmt: skip
         ret = row["charts/episodic_return"]
         if not math.isnan(ret):
-            recent.append(ret)
-            del recent[:-10]
-        bar.n = row["global_step"]
-        bar.set_postfix(
-            sps=f"{row['charts/SPS']:.0f}",
-            ret=f"{sum(recent) / len(recent):.1f}" if recent else "-",
-            refresh=False,
-        )
-        bar.refresh()
+            self.recent = [*self.recent[-9:], ret]
+        self.bar.n = row["global_step"]
+        extra = {"p": f"{row['transfer/p']:.2f}"} if "transfer/p" in row else {}
+        mean = f"{sum(self.recent) / len(self.recent):.1f}" if self.recent else "-"
+        self.bar.set_postfix(sps=f"{row['charts/SPS']:.0f}", ret=mean, **extra, refresh=False)
+        self.bar.refresh()
 
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _train(run: RunConfig, model_cfg: Any) -> None:
+    from turret.algos.ppo import train
+
+    progress = _Progress(run.num_updates * run.ppo.steps_per_update)
     try:
-        result = train(cfg, callback=progress)
+        result = train(run, model_cfg, callback=progress)
     finally:
-        for bar in bars:
-            bar.close()
+        progress.close()
     last = result.metrics[-1] if result.metrics else None
     if last is not None:
         print(
-            f"done: {last['global_step']} steps, last episodic return {last['charts/episodic_return']:.1f}"
+            f"done: {last['global_step']} steps, last episodic return "
+            f"{last['charts/episodic_return']:.1f}"
         )
     print(f"run directory: {result.run_dir.path}")
+
+
+def train_command(cfg: TrainCommand) -> None:
+    """Train a policy with PPO; writes config, metrics, TensorBoard events and checkpoints."""
+    _train(cfg.run, _model_config(cfg.run.method, cfg.model))
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferCommand:
+    """``turret transfer --env TARGET --source SRC --source SRC ...``."""
+
+    env: str
+    """Target env id (any robot, see `turret robots`)."""
+    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """A source policy: run directory of `turret train --method turret` or a zoo name
+    (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
+    total_timesteps: int = 1_000_000
+    """Environment steps to train the target for."""
+    seed: int = 1
+    """Seed of torch, the environments and everything else random."""
+    num_envs: int = 16
+    """Environments stepped in parallel."""
+    run_dir: Path | None = None
+    """Run directory (default: runs/ENV__turret-transfer__sSEED)."""
+    resume: bool = False
+    """Continue the run in --run-dir from its last checkpoint."""
+    weighting: Literal["distance", "performance"] = "distance"
+    """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
+    p_start: float = 0.0
+    """Target independence p at the start of training."""
+    p_ramp_fraction: float = 0.5
+    """Fraction of training over which p rises linearly to 1 (then sources are dropped)."""
+    model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """The target's structured network (``--propagation mean``: "w/o attention")."""
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    """PPO hyperparameters."""
+
+
+def transfer_command(cfg: TransferCommand) -> None:
+    """Train a target robot with TURRET's adaptive transfer from frozen source policies."""
+    from turret.transfer.config import TransferConfig
+
+    model = TransferConfig(
+        sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
+        p_ramp_fraction=cfg.p_ramp_fraction, target=cfg.model,
+    )  # fmt: skip
+    run = RunConfig(
+        env=cfg.env, method="turret-transfer", total_timesteps=cfg.total_timesteps,
+        seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
+    )  # fmt: skip
+    _train(run, model)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +184,122 @@ def eval_command(cfg: EvalConfig) -> None:
     )
 
 
-#: name -> (options dataclass, function). The lead adds robots, zoo, transfer, demo, omega.
+@dataclasses.dataclass(frozen=True)
+class RobotsConfig:
+    """``turret robots [NAME] [--dot]``."""
+
+    name: tyro.conf.Positional[str | None] = None
+    """A robot (name, registered id or MJCF path) to show; omit to list them all."""
+    dot: bool = False
+    """Print the graph as Graphviz DOT (pipe into `dot -Tpng -o robot.png`)."""
+
+
+def robots_command(cfg: RobotsConfig) -> None:
+    """List the robots, or show one robot's morphology graph as the network sees it."""
+    import warnings
+
+    import turret
+    from turret.envs.morphology import describe
+
+    if cfg.name is None:
+        for name, text in turret.list_robots():
+            print(f"{name:<14} {text}")
+        print("any MJCF     turret.make('path/to/robot.xml'): motor-actuated hinges, one root body")
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = turret.make(cfg.name).unwrapped
+    print(env.morphology.to_dot() if cfg.dot else describe(env.morphology, env.model), end="\n")
+
+
+@dataclasses.dataclass(frozen=True)
+class ZooConfig:
+    """``turret zoo``."""
+
+
+def zoo_command(cfg: ZooConfig) -> None:
+    """List the trained source policies shipped with turret and their final returns."""
+    from turret.experiments.zoo import list_zoo
+
+    entries = list_zoo()
+    if not entries:
+        print("the zoo is empty")
+        return
+    print(f"{'name':<14} {'env':<14} {'method':<8} {'steps':>9} {'final return':>12}")
+    for e in entries:
+        print(
+            f"{e['name']:<14} {e['env']:<14} {e['method']:<8} {e['steps']:>9,} "
+            f"{e['final_return']:>12.1f}"
+        )
+    print("use one as a source: turret transfer --env TARGET --source NAME ...")
+
+
+@dataclasses.dataclass(frozen=True)
+class OmegaConfig:
+    """``turret omega --run DIR``."""
+
+    run: Path
+    """Run directory of `turret transfer`."""
+    out: Path | None = None
+    """PNG to write (default: RUN/omega.png)."""
+    seed: int = 0
+    """Seed of the episode's env."""
+    max_steps: int = 1000
+    """Step cap of the episode."""
+
+
+def omega_command(cfg: OmegaConfig) -> None:
+    """Plot which source the target listens to (omega_i) over one episode."""
+    import numpy as np
+
+    from turret.analysis.omega import rollout_omega
+    from turret.analysis.plots import plot_omega
+
+    omega, names, ret = rollout_omega(cfg.run, cfg.seed, cfg.max_steps)
+    out = cfg.out or Path(cfg.run) / "omega.png"
+    plot_omega(omega, names, out, f"{Path(cfg.run).name}: omega over one episode, return {ret:.1f}")
+    means = ", ".join(f"{n} {m:.2f}" for n, m in zip(names, np.mean(omega, 0), strict=True))
+    print(f"{len(omega)} steps, return {ret:.1f}; mean omega: {means}")
+    print(f"wrote {out}")
+
+
+def demo_command(cfg: DemoConfig) -> None:
+    """The main job: TURRET transfer vs from scratch on Centipede-8, with plot and summary."""
+    from turret.experiments.demo import run_demo
+
+    bars: dict[str, _Progress] = {}
+
+    def progress(label: str, row: dict[str, Any]) -> None:
+        if label not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[label] = _Progress(cfg.total_timesteps, desc=label)
+        bars[label](row)
+
+    try:
+        summary, png = run_demo(cfg, progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    print(f"\n{cfg.target}, {cfg.total_timesteps:,} steps, seed {cfg.seed}")
+    print(f"{'method':<22} {'jumpstart':>10} {'AUC (mean return)':>18} {'final return':>13}")
+    for label, t in summary.items():
+        print(
+            f"{label:<22} {t['jumpstart_mean']:>10.1f} {t['auc_mean']:>18.1f} "
+            f"{t['final_mean']:>13.1f}"
+        )
+    print(f"learning curves: {png}")
+
+
+#: name -> (options dataclass, function).
 COMMANDS: dict[str, tuple[type, Callable[[Any], None]]] = {
-    "train": (RunConfig, train_command),
+    "demo": (DemoConfig, demo_command),
+    "train": (TrainCommand, train_command),
+    "transfer": (TransferCommand, transfer_command),
     "eval": (EvalConfig, eval_command),
+    "omega": (OmegaConfig, omega_command),
+    "robots": (RobotsConfig, robots_command),
+    "zoo": (ZooConfig, zoo_command),
 }
 
 

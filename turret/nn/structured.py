@@ -25,9 +25,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import torch
+import tyro
 from torch import Tensor, nn
 from torch.distributions import Normal
 
@@ -50,7 +51,9 @@ class StructuredConfig:
     """Node width ``D``: output of ``F_in``, of every layer of ``P``, and of ``F_read``."""
     in_hidden: tuple[int, ...] = ()
     """Hidden widths of ``F_in`` (empty: one linear layer ``F -> D`` plus activation)."""
-    propagation: Literal["attention", "mean"] = "attention"
+    propagation: Annotated[
+        Literal["attention", "mean"], tyro.conf.arg(aliases=("--propagation",))
+    ] = "attention"
     """``P``'s layer: GAT (TURRET) or mean aggregation (the "w/o attention" ablation)."""
     num_layers: int = 3
     """Number ``K`` of propagation layers."""

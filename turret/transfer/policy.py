@@ -159,6 +159,13 @@ class TransferPolicy(nn.Module):
             return self.perf_omega.expand(s_emb.shape[0], -1)
         return transfer_weights(s_emb.detach(), s_emb_sources, self.cfg.eps)
 
+    @torch.no_grad()
+    def omega(self, obs: Tensor) -> Tensor:
+        """``omega [B, S]`` of raw observations, whatever ``p`` is (for analysis)."""
+        embs, _, _ = self.source_outputs(obs)
+        s_emb = self.target.actor.embed(self.target.normalize(obs), self.bias)
+        return self._omega(s_emb, embs)
+
     def mixed_outputs(
         self, obs: Tensor, aux: Tensor | None = None, omega: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:

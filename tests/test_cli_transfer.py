@@ -1,0 +1,177 @@
+"""End to end: `turret transfer` / `omega` / `robots` / `zoo` / `demo` on tiny budgets."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import pytest
+from test_transfer import SMALL, _save_source
+
+from turret.algos.ppo import TIME_COLUMNS, train
+from turret.cli import main
+from turret.experiments.config import PPOConfig, RunConfig
+from turret.experiments.demo import DemoConfig, run_demo
+from turret.transfer.config import TransferConfig
+
+TINY_PPO = PPOConfig(steps_per_update=64, num_minibatches=2, update_epochs=2)
+
+
+def _rows(run_dir):
+    with open(Path(run_dir) / "metrics.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLUMNS} for r in csv.DictReader(f)]
+
+
+@pytest.fixture
+def two_sources(tmp_path):
+    return (_save_source(tmp_path, "Centipede-2", seed=1), _save_source(tmp_path, "Hopper", seed=2))
+
+
+class _KilledError(Exception):
+    pass
+
+
+def _kill_at(update):
+    def callback(row):
+        if row["update"] == update:
+            raise _KilledError  # after update - 1 was checkpointed, before this one is
+
+    return callback
+
+
+def _transfer_run(run_dir, sources, total=256, resume=False, weighting="distance", callback=None):
+    cfg = RunConfig(
+        env="Centipede-3", method="turret-transfer", total_timesteps=total, seed=3, num_envs=4,
+        run_dir=run_dir, resume=resume, checkpoint_every=1, ppo=TINY_PPO,
+    )  # fmt: skip
+    model = TransferConfig(sources=sources, target=SMALL, weighting=weighting, perf_max_steps=5)
+    return train(cfg, model, callback)
+
+
+@pytest.mark.parametrize("weighting", ["distance", "performance"])
+def test_transfer_logs_p_and_omega_and_resumes_exactly(tmp_path, two_sources, weighting):
+    full = tmp_path / "full"
+    _transfer_run(full, two_sources, weighting=weighting)
+    rows = _rows(full)
+    assert [float(r["transfer/p"]) for r in rows] == [0.0, 0.5, 1.0, 1.0]
+    first = rows[0]
+    omega = [
+        float(first[k]) for k in first if k.startswith("transfer/omega_") and "entropy" not in k
+    ]
+    assert sum(omega) == pytest.approx(1.0)
+    assert "transfer/omega_1_Hopper" in first and first["transfer/omega_entropy"] != ""
+    # killed after two updates, then resumed: the same metrics, row for row
+    part = tmp_path / "part"
+    with pytest.raises(_KilledError):
+        _transfer_run(part, two_sources, weighting=weighting, callback=_kill_at(3))
+    _transfer_run(part, two_sources, resume=True, weighting=weighting)
+    assert _rows(part) == rows
+
+
+def test_transfer_cli_and_omega_plot(tmp_path, two_sources, capsys):
+    run = tmp_path / "run"
+    main([
+        "transfer", "--env", "Centipede-3", "--source", two_sources[0], "--source", two_sources[1],
+        "--total-timesteps", "128", "--num-envs", "4", "--ppo.steps-per-update", "64",
+        "--ppo.num-minibatches", "2", "--model.hidden", "16", "--model.heads", "2",
+        "--model.readout-heads", "2", "--model.s-emb-dim", "8", "--model.out-hidden", "12", "10",
+        "--run-dir", str(run),
+    ])  # fmt: skip
+    assert (run / "model.safetensors").is_file()
+    main(["omega", "--run", str(run), "--max-steps", "20"])
+    out = capsys.readouterr().out
+    assert "mean omega: Centipede-2" in out and (run / "omega.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_transfer_cli_refuses_bad_sources(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["transfer", "--env", "Centipede-3", "--run-dir", str(tmp_path / "r")])
+    assert e.value.code == 2 and "at least one source" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(
+            [
+                "transfer",
+                "--env",
+                "Centipede-3",
+                "--source",
+                "NoSuchZoo",
+                "--run-dir",
+                str(tmp_path / "r"),
+            ]
+        )
+    assert "neither a run directory nor a zoo policy" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_omega_refuses_a_non_transfer_run(tmp_path, capsys):
+    src = _save_source(tmp_path, "Centipede-2")
+    with pytest.raises(SystemExit):
+        main(["omega", "--run", src])
+    assert "needs a run of `turret transfer`" in capsys.readouterr().err
+
+
+def test_train_turret_with_mean_propagation(tmp_path):
+    run = tmp_path / "mean"
+    main([
+        "train", "--env", "Centipede-2", "--method", "turret", "--propagation", "mean",
+        "--total-timesteps", "64", "--num-envs", "4", "--ppo.steps-per-update", "64",
+        "--ppo.num-minibatches", "2", "--run-dir", str(run),
+    ])  # fmt: skip
+    text = (run / "config.json").read_text()
+    assert '"propagation": "mean"' in text
+
+
+def test_model_options_are_refused_for_the_mlp(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(
+            [
+                "train",
+                "--env",
+                "Hopper",
+                "--method",
+                "ppo",
+                "--propagation",
+                "mean",
+                "--run-dir",
+                str(tmp_path / "x"),
+            ]
+        )
+    assert "does not use them" in capsys.readouterr().err
+
+
+def test_robots_and_zoo_commands(capsys):
+    main(["robots"])
+    assert "Centipede-12" in capsys.readouterr().out
+    main(["robots", "Centipede-4"])
+    out = capsys.readouterr().out
+    assert "11 nodes" in out and "body_pitch_1" in out
+    main(["robots", "Hopper", "--dot"])
+    assert capsys.readouterr().out.startswith('graph "Hopper"')
+    main(["zoo"])
+    assert capsys.readouterr().out.strip()
+
+
+def test_demo_trains_both_and_reports(tmp_path, two_sources):
+    cfg = DemoConfig(
+        target="Centipede-2",
+        source=two_sources,
+        total_timesteps=2048,
+        num_envs=8,
+        out_dir=tmp_path / "demo",
+    )
+    # the demo uses the default network, so sources with other widths are refused...
+    with pytest.raises(Exception, match="hidden widths"):
+        run_demo(cfg)
+    # ...and default-width sources work
+    big = tuple(
+        _save_source(tmp_path, env, cfg=dataclasses.replace(SMALL, **_DEFAULT_WIDTHS), seed=4 + i)
+        for i, env in enumerate(["Centipede-2", "Hopper"])
+    )
+    summary, png = run_demo(dataclasses.replace(cfg, source=big))
+    assert set(summary) == {"TURRET transfer", "TURRET from scratch"}
+    assert all(t["runs"] == 1 and t["steps"] == 2048 for t in summary.values())
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+_DEFAULT_WIDTHS = {"s_emb_dim": 64, "out_hidden": (64, 64)}

@@ -1,0 +1,84 @@
+"""``turret demo``: TURRET transfer against learning from scratch, at one small budget.
+
+Trains the target robot twice with the same seed and budget: with adaptive transfer from
+the shipped zoo sources (method ``turret-transfer``) and from scratch (method ``turret``),
+then plots both learning curves and reports jumpstart, area under the curve and final
+return. Rerunning resumes (or skips) the runs already in ``out_dir``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from turret.analysis.metrics import summarize
+from turret.analysis.plots import plot_learning_curves
+from turret.experiments.config import RunConfig
+from turret.nn.structured import StructuredConfig
+from turret.transfer.config import TransferConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """``turret demo``: transfer vs scratch on a small budget (defaults finish in minutes)."""
+
+    target: str = "Centipede-8"
+    """Target robot."""
+    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ("Centipede-4", "Centipede-6")
+    """Source policies (zoo names or run directories); repeat the flag for several."""
+    total_timesteps: int = 30_720
+    """Environment steps of each of the two runs."""
+    seed: int = 1
+    """Seed of both runs (same target initialisation and env seeds)."""
+    num_envs: int = 16
+    """Parallel environments per run."""
+    out_dir: Path = Path("runs/demo")
+    """Where the two run directories, the plot and the summary go."""
+
+
+def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
+    """``{label: (run config, model config)}`` of the demo's two runs."""
+    net = StructuredConfig()
+    common = {
+        "env": cfg.target,
+        "total_timesteps": cfg.total_timesteps,
+        "seed": cfg.seed,
+        "num_envs": cfg.num_envs,
+    }
+    runs = {}
+    for label, method, model in (
+        ("TURRET transfer", "turret-transfer", TransferConfig(sources=cfg.source, target=net)),
+        ("TURRET from scratch", "turret", net),
+    ):
+        run_dir = cfg.out_dir / method
+        resume = (run_dir / "config.json").is_file()
+        runs[label] = (RunConfig(method=method, run_dir=run_dir, resume=resume, **common), model)
+    return runs
+
+
+def run_demo(
+    cfg: DemoConfig, callback: Callable[[str, dict[str, Any]], None] | None = None
+) -> tuple[dict[str, dict[str, float]], Path]:
+    """Trains both runs, plots them; returns ``({label: summary}, png path)``."""
+    from turret.algos.ppo import train
+
+    runs = demo_runs(cfg)
+    for label, (run_cfg, model_cfg) in runs.items():
+        train(
+            run_cfg,
+            model_cfg,
+            None if callback is None else lambda row, lb=label: callback(lb, row),
+        )
+    groups = {label: [run_cfg.run_dir] for label, (run_cfg, _) in runs.items()}
+    names = " + ".join(cfg.source)
+    png = plot_learning_curves(
+        groups,
+        cfg.out_dir / "demo_curve.png",
+        title=f"{cfg.target}: transfer from {names} vs scratch (seed {cfg.seed})",
+    )
+    summary = {label: summarize(dirs, cfg.total_timesteps) for label, dirs in groups.items()}
+    return summary, png
