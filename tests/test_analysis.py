@@ -72,3 +72,18 @@ def test_read_curve_skips_updates_without_episodes_and_summarize(tmp_path):
     assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
     png = plot_omega(np.array([[0.2, 0.8], [0.6, 0.4]]), ["s0", "s1"], tmp_path / "om.png", "x")
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_curves_command(tmp_path, capsys):
+    from turret.cli import main
+
+    a = _write_run(tmp_path / "a", [1.0, 2.0, 3.0, 4.0])
+    b = _write_run(tmp_path / "b", [3.0, 4.0, 5.0, 6.0])
+    main(["curves", "--group", f"A={a},{b}", "--out", str(tmp_path / "c.png")])
+    out = capsys.readouterr().out
+    # final return = last 10% of 100..400 -> the last row: (4 + 6) / 2
+    assert "| A | 2 | 400 |" in out and "5.0 ± 1.0" in out
+    assert (tmp_path / "c.png").is_file()
+    with pytest.raises(SystemExit):
+        main(["curves", "--group", "no-equals-sign"])
+    assert "LABEL=RUN_DIR" in capsys.readouterr().err

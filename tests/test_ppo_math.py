@@ -178,3 +178,20 @@ def test_explained_variance():
     assert explained_variance(y, y) == pytest.approx(1.0)
     assert explained_variance(torch.full_like(y, y.mean()), y) == pytest.approx(0.0)
     assert math.isnan(explained_variance(y, torch.ones(4)))
+
+
+def test_gaussian_log_prob_entropy_matches_torch_normal():
+    from torch.distributions import Normal
+
+    from turret.algos.ppo_math import gaussian_log_prob_entropy
+
+    torch.manual_seed(0)
+    mean, log_std, actions = torch.randn(5, 3), torch.randn(3), torch.randn(5, 3)
+    log_prob, entropy = gaussian_log_prob_entropy(mean, log_std, actions)
+    dist = Normal(mean, log_std.exp())
+    assert torch.allclose(log_prob, dist.log_prob(actions).sum(-1), atol=1e-6)
+    assert torch.allclose(entropy, dist.entropy().sum(-1), atol=1e-6)
+    # by hand, one dimension: N(0, 1) at 0 has log density -log(sqrt(2 pi))
+    lp, ent = gaussian_log_prob_entropy(torch.zeros(1, 1), torch.zeros(1), torch.zeros(1, 1))
+    assert lp.item() == pytest.approx(-0.5 * math.log(2 * math.pi))
+    assert ent.item() == pytest.approx(0.5 + 0.5 * math.log(2 * math.pi))

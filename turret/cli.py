@@ -291,6 +291,50 @@ def demo_command(cfg: DemoConfig) -> None:
     print(f"learning curves: {png}")
 
 
+@dataclasses.dataclass(frozen=True)
+class CurvesConfig:
+    """``turret curves --group LABEL=DIR,DIR ... --out PNG``."""
+
+    group: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """``LABEL=RUN_DIR[,RUN_DIR...]``: one curve (mean +- std over its runs); repeatable."""
+    out: Path = Path("curves.png")
+    """PNG to write."""
+    title: str = ""
+    """Figure title."""
+    total_timesteps: int | None = None
+    """Compute the area under the curve up to this step (default: each run's end)."""
+
+
+def curves_command(cfg: CurvesConfig) -> None:
+    """Plot learning curves of run groups and print jumpstart, AUC and final return."""
+    from turret.analysis.metrics import summarize
+    from turret.analysis.plots import plot_learning_curves
+
+    groups = {}
+    for spec in cfg.group:
+        label, sep, dirs = spec.partition("=")
+        if not sep or not dirs:
+            raise ConfigError(f"--group wants LABEL=RUN_DIR[,RUN_DIR...], got {spec!r}")
+        groups[label] = [Path(d) for d in dirs.split(",")]
+        missing = [str(d) for d in groups[label] if not (d / "metrics.csv").is_file()]
+        if missing:
+            raise ConfigError(f"no metrics.csv in {', '.join(missing)}")
+    if not groups:
+        raise ConfigError("pass at least one --group LABEL=RUN_DIR[,RUN_DIR...]")
+    png = plot_learning_curves(groups, cfg.out, cfg.title)
+    print("| method | runs | steps | jumpstart | AUC (mean return) | final return (95% CI) |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for label, dirs in groups.items():
+        t = summarize(dirs, cfg.total_timesteps)
+        print(
+            f"| {label} | {t['runs']:.0f} | {t['steps']:,.0f} | "
+            f"{t['jumpstart_mean']:.1f} ± {t['jumpstart_std']:.1f} | "
+            f"{t['auc_mean']:.1f} ± {t['auc_std']:.1f} | {t['final_mean']:.1f} ± "
+            f"{t['final_std']:.1f} [{t['final_ci_low']:.1f}, {t['final_ci_high']:.1f}] |"
+        )
+    print(f"wrote {png}")
+
+
 #: name -> (options dataclass, function).
 COMMANDS: dict[str, tuple[type, Callable[[Any], None]]] = {
     "demo": (DemoConfig, demo_command),
@@ -298,6 +342,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], None]]] = {
     "transfer": (TransferCommand, transfer_command),
     "eval": (EvalConfig, eval_command),
     "omega": (OmegaConfig, omega_command),
+    "curves": (CurvesConfig, curves_command),
     "robots": (RobotsConfig, robots_command),
     "zoo": (ZooConfig, zoo_command),
 }

@@ -24,7 +24,7 @@ from torch.nn import functional as F
 
 from turret.algos.normalize import RunningNorm
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
-from turret.algos.ppo_math import PPOLoss, ppo_loss_grads
+from turret.algos.ppo_math import PPOLoss, gaussian_log_prob_entropy, ppo_loss_grads
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 _LOG_2PI = math.log(2 * math.pi)
@@ -104,9 +104,7 @@ class MLPPolicy(nn.Module):
         x = self._features(obs)
         mean = self.actor_mean(x)
         log_std = self.log_std
-        z = (actions - mean) * torch.exp(-log_std)
-        log_prob = -0.5 * z.pow(2).sum(-1) - (log_std.sum() + 0.5 * _LOG_2PI * log_std.numel())
-        entropy = (0.5 + 0.5 * _LOG_2PI + log_std).sum().expand(obs.shape[0])
+        log_prob, entropy = gaussian_log_prob_entropy(mean, log_std, actions)
         return log_prob, entropy, self.critic(x).squeeze(-1)
 
     # ------------------------------------------------------------ hand-derived backward

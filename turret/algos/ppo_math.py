@@ -24,6 +24,7 @@ The clipped surrogate objective (Schulman et al. 2017), with CleanRL's conventio
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -233,3 +234,27 @@ def explained_variance(predictions: Tensor, targets: Tensor) -> float:
     if var == 0:
         return float("nan")
     return float(1.0 - (targets - predictions).var() / var)
+
+
+def gaussian_log_prob_entropy(
+    mean: Tensor, log_std: Tensor, actions: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Log-probability and entropy of a diagonal Gaussian with state-independent std.
+
+    Equal to ``Normal(mean, log_std.exp()).log_prob(actions).sum(-1)`` and
+    ``.entropy().sum(-1)``, without building a distribution (PPO evaluates it per
+    minibatch).
+
+    Args:
+        mean: ``[B, A]``.
+        log_std: ``[A]``.
+        actions: ``[B, A]``.
+
+    Returns:
+        ``(log_prob [B], entropy [B])``.
+    """
+    z = (actions - mean) * torch.exp(-log_std)
+    log_norm = log_std.sum() + 0.5 * math.log(2 * math.pi) * log_std.numel()
+    log_prob = -0.5 * z.pow(2).sum(-1) - log_norm
+    entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum().expand(mean.shape[0])
+    return log_prob, entropy

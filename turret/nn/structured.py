@@ -24,7 +24,6 @@ API for transfer and for running on another robot's graph: see ``TurretPolicy`` 
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Annotated, Literal, NamedTuple
 
 import torch
@@ -34,13 +33,12 @@ from torch.distributions import Normal
 
 from turret.algos.normalize import RunningNorm
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
+from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.envs.morphology import Morphology
 from turret.errors import ConfigError
 from turret.nn.gat import Propagation, graph_bias
 from turret.nn.mlp import MLP, Activation, LateralFn
 from turret.nn.set_transformer import SetTransformerReadout
-
-_LOG_2PI = math.log(2 * math.pi)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -328,9 +326,7 @@ class TurretPolicy(nn.Module):
         graph = self._graph(x, None, None)
         mean = self.actor(x, graph)
         log_std = self.log_std
-        z = (actions - mean) * torch.exp(-log_std)
-        log_prob = -0.5 * z.pow(2).sum(-1) - (log_std.sum() + 0.5 * _LOG_2PI * log_std.numel())
-        entropy = (0.5 + 0.5 * _LOG_2PI + log_std).sum().expand(obs.shape[0])
+        log_prob, entropy = gaussian_log_prob_entropy(mean, log_std, actions)
         return log_prob, entropy, self.critic(x, graph).squeeze(-1)
 
     def actor_outputs(

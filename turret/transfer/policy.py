@@ -29,11 +29,11 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.distributions import Normal
 
+from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.nn.structured import TurretPolicy, adjacency_tensor, graph_bias
 from turret.transfer.config import TransferConfig
 from turret.transfer.weights import (
@@ -45,7 +45,6 @@ from turret.transfer.weights import (
 )
 
 log = logging.getLogger(__name__)
-_LOG_2PI = float(np.log(2 * np.pi))
 
 
 class TransferPolicy(nn.Module):
@@ -206,9 +205,7 @@ class TransferPolicy(nn.Module):
             return self.target.evaluate_actions(obs, actions)
         mean, value, _ = self.mixed_outputs(obs, aux)
         log_std = self.target.log_std
-        z = (actions - mean) * torch.exp(-log_std)
-        log_prob = -0.5 * z.pow(2).sum(-1) - (log_std.sum() + 0.5 * _LOG_2PI * log_std.numel())
-        ent = (0.5 + 0.5 * _LOG_2PI + log_std).sum().expand(obs.shape[0])
+        log_prob, ent = gaussian_log_prob_entropy(mean, log_std, actions)
         return log_prob, ent, value
 
     # ------------------------------------------------------------------ w/o distance
