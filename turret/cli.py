@@ -257,7 +257,10 @@ def omega_command(cfg: OmegaConfig) -> None:
 
     omega, names, ret = rollout_omega(cfg.run, cfg.seed, cfg.max_steps)
     out = cfg.out or Path(cfg.run) / "omega.png"
-    plot_omega(omega, names, out, f"{Path(cfg.run).name}: omega over one episode, return {ret:.1f}")
+    labels = [f"source {i}: {n}" for i, n in enumerate(names)]
+    plot_omega(
+        omega, labels, out, f"{Path(cfg.run).name}: omega over one episode, return {ret:.1f}"
+    )
     means = ", ".join(f"{n} {m:.2f}" for n, m in zip(names, np.mean(omega, 0), strict=True))
     print(f"{len(omega)} steps, return {ret:.1f}; mean omega: {means}")
     print(f"wrote {out}")
