@@ -175,3 +175,13 @@ def test_demo_trains_both_and_reports(tmp_path, two_sources):
 
 
 _DEFAULT_WIDTHS = {"s_emb_dim": 64, "out_hidden": (64, 64)}
+
+
+def test_a_transfer_run_can_be_a_source(tmp_path, two_sources):
+    from turret.transfer.sources import load_source
+
+    run = tmp_path / "chain"
+    _transfer_run(run, two_sources, total=64)
+    policy, meta = load_source(str(run))
+    assert meta["method"] == "turret-transfer" and type(policy).__name__ == "TurretPolicy"
+    assert policy.morphology.name == "Centipede-3"

@@ -40,6 +40,9 @@ def load_source(source: str) -> tuple[TurretPolicy, dict]:
 
     path = resolve_source(source)
     policy, meta = load_policy(path)
+    if isinstance(policy, TransferPolicy):
+        # a transferred target is a structured policy of its robot like any other
+        policy = policy.target
     if not isinstance(policy, TurretPolicy):
         raise CheckpointError(
             f"source {source!r} is a {meta.get('method')!r} policy; transfer needs structured "
