@@ -30,7 +30,7 @@ class DemoConfig:
     """Target robot."""
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ("Centipede-4", "Centipede-6")
     """Source policies (zoo names or run directories); repeat the flag for several."""
-    total_timesteps: int = 30_720
+    total_timesteps: int = 20_480
     """Environment steps of each of the two runs."""
     seed: int = 1
     """Seed of both runs (same target initialisation and env seeds)."""

@@ -12,6 +12,7 @@ Refresh an entry from a finished (or partly trained) run directory:
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 import sys
@@ -44,17 +45,30 @@ def export_run(run_dir: str | Path, name: str) -> Path:
         raise CheckpointError(f"{run_dir} lacks {missing}; is it a turret run directory?")
     meta = json.loads((run_dir / "model.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())
-    steps, returns = read_curve(run_dir)
     dest = ZOO_DIR / name
     dest.mkdir(parents=True, exist_ok=True)
-    for f in _FILES:
+    for f in _FILES[:2]:
         shutil.copy2(run_dir / f, dest / f)
+    # The curve stops where the policy was saved (a run killed between checkpoints has
+    # logged a few updates more than its model holds).
+    model_step = meta.get("global_step")
+    with (
+        (run_dir / "metrics.csv").open(newline="") as src,
+        (dest / "metrics.csv").open("w", newline="") as out,
+    ):
+        rows = csv.DictReader(src)
+        writer = csv.DictWriter(out, fieldnames=rows.fieldnames)
+        writer.writeheader()
+        writer.writerows(
+            r for r in rows if model_step is None or int(r["global_step"]) <= model_step
+        )
+    steps, returns = read_curve(dest)
     run = config.get("run", config)
     entry = {
         "name": name,
         "env": meta["env"]["env_id"],
         "method": meta["method"],
-        "steps": int(meta.get("global_step", steps[-1] if len(steps) else 0)),
+        "steps": int(model_step if model_step is not None else (steps[-1] if len(steps) else 0)),
         "planned_steps": int(run.get("total_timesteps", 0)),
         "final_return": round(final_return(steps, returns), 1),
         "command": (

@@ -1,0 +1,58 @@
+"""The shipped zoo: every entry loads as a structured policy and matches its own record."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+import turret
+from turret.analysis.metrics import final_return, read_curve
+from turret.experiments.checkpoint import load_policy
+from turret.experiments.zoo import ZOO_DIR, export_run, list_zoo
+from turret.nn.structured import TurretPolicy
+
+ENTRIES = list_zoo()
+
+
+def test_zoo_has_the_demo_sources():
+    assert {"Centipede-4", "Centipede-6"} <= {e["name"] for e in ENTRIES}
+
+
+@pytest.mark.parametrize("entry", ENTRIES, ids=[e["name"] for e in ENTRIES])
+def test_zoo_entry_loads_and_matches_its_record(entry):
+    path = ZOO_DIR / entry["name"]
+    policy, meta = load_policy(path)
+    assert isinstance(policy, TurretPolicy) and meta["method"] == "turret"
+    assert meta["env"]["env_id"] == entry["env"] and meta["global_step"] == entry["steps"]
+    with (path / "metrics.csv").open() as f:
+        logged = [int(row["global_step"]) for row in csv.DictReader(f)]
+    assert logged[-1] == entry["steps"]  # the curve ends where the model was saved
+    steps, returns = read_curve(path)
+    assert round(final_return(steps, returns), 1) == entry["final_return"]
+    env = turret.make(entry["env"])
+    obs, _ = env.reset(seed=0)
+    with torch.no_grad():
+        action = policy.distribution(torch.from_numpy(obs)[None]).mean
+    assert action.shape == (1, env.action_space.shape[0]) and torch.isfinite(action).all()
+
+
+def test_export_run_round_trip(tmp_path, monkeypatch):
+    import turret.experiments.zoo as zoo
+
+    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
+    src = ZOO_DIR / ENTRIES[0]["name"]
+    run = tmp_path / "run"
+    run.mkdir()
+    for f in ("model.safetensors", "model.json", "metrics.csv"):
+        (run / f).write_bytes((src / f).read_bytes())
+    (run / "config.json").write_text(json.dumps({"run": {"env": "X", "method": "turret"}}))
+    dest = export_run(run, "copy")
+    record = json.loads((dest / "zoo.json").read_text())
+    assert (
+        record["steps"] == ENTRIES[0]["steps"]
+        and record["final_return"] == ENTRIES[0]["final_return"]
+    )
+    assert zoo.list_zoo()[0]["name"] == "copy"
