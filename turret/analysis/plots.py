@@ -14,6 +14,15 @@ import numpy as np
 from turret.analysis.metrics import on_grid, read_curve
 
 
+def _save(fig: plt.Figure, out: str | Path) -> Path:
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def plot_learning_curves(
     groups: Mapping[str, Sequence[str | Path]],
     out: str | Path,
@@ -46,12 +55,7 @@ def plot_learning_curves(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: str) -> Path:
@@ -65,9 +69,4 @@ def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: 
     ax.set_ylabel("omega (source weight)")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
