@@ -43,16 +43,20 @@ def _mjcf_entry(path: str, obs_mode: str = "graph", **kwargs):
     return LocomotionEnv(load_model(path), name, obs_mode=obs_mode, **kwargs)
 
 
-def _register_centipede(n: int) -> str:
-    env_id = f"{NAMESPACE}/Centipede-{n}-v0"
+def _register(env_id: str, entry: str, **kwargs) -> str:
+    """Registers ``env_id`` once (importing turret twice must not re-register)."""
     if env_id not in gym.registry:
         gym.register(
             env_id,
-            entry_point="turret.envs.registry:_centipede_entry",
+            entry_point=f"turret.envs.registry:{entry}",
             max_episode_steps=MAX_EPISODE_STEPS,
-            kwargs={"n": n},
+            kwargs=kwargs,
         )
     return env_id
+
+
+def _register_centipede(n: int) -> str:
+    return _register(f"{NAMESPACE}/Centipede-{n}-v0", "_centipede_entry", n=n)
 
 
 def register_envs() -> None:
@@ -60,20 +64,8 @@ def register_envs() -> None:
     for n in _REGISTERED_CENTIPEDES:
         _register_centipede(n)
     for robot in STANDARD_ROBOTS:
-        env_id = f"{NAMESPACE}/{robot}-v0"
-        if env_id not in gym.registry:
-            gym.register(
-                env_id,
-                entry_point="turret.envs.registry:_standard_entry",
-                max_episode_steps=MAX_EPISODE_STEPS,
-                kwargs={"robot": robot},
-            )
-    if f"{NAMESPACE}/MJCF-v0" not in gym.registry:
-        gym.register(
-            f"{NAMESPACE}/MJCF-v0",
-            entry_point="turret.envs.registry:_mjcf_entry",
-            max_episode_steps=MAX_EPISODE_STEPS,
-        )
+        _register(f"{NAMESPACE}/{robot}-v0", "_standard_entry", robot=robot)
+    _register(f"{NAMESPACE}/MJCF-v0", "_mjcf_entry")
 
 
 def list_robots() -> list[tuple[str, str]]:
