@@ -159,3 +159,67 @@ def test_resume_repairs_a_half_written_model_and_removes_temp_files(tmp_path):
     main(train_args(run_dir, "--resume", steps=512))
     load_policy(run_dir)
     assert not list(run_dir.glob(".*.tmp*"))
+
+
+# ---- --env-kwargs: a user's MJCF robot with its own constructor arguments
+
+CRAWLER = str(Path(__file__).parent / "assets" / "crawler.xml")
+# Only the alive bonus, 7 per step: an episode's return is exactly 7 x its length.
+ALIVE_ONLY = '{"healthy_reward": 7.0, "ctrl_cost_weight": 0.0, "forward_reward_weight": 0.0}'
+
+
+def crawler_args(run_dir: Path, *extra: str) -> list[str]:
+    return ["train", "--env", CRAWLER, "--method", "ppo", "--total-timesteps", "256", "--seed", "2",
+            "--run-dir", str(run_dir), *TINY, *extra]  # fmt: skip
+
+
+def test_env_kwargs_reach_the_env_the_checkpoint_and_eval(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    main(crawler_args(run_dir, "--env-kwargs", ALIVE_ONLY))
+    config = json.loads((run_dir / "config.json").read_text())
+    assert json.loads(config["run"]["env_kwargs"])["healthy_reward"] == 7.0
+    meta = json.loads((run_dir / "model.json").read_text())
+    assert meta["env"]["env_kwargs"] == json.loads(ALIVE_ONLY)
+    capsys.readouterr()
+    main(["eval", "--run", str(run_dir), "--episodes", "2", "--stochastic"])
+    mean = float(capsys.readouterr().out.split("mean ")[1].split()[0])
+    assert mean > 0 and (mean / 7.0) == pytest.approx(round(mean / 7.0))  # 7 per step
+    # eval can override them: with no alive bonus and no costs every reward is 0
+    zero = '{"healthy_reward": 0.0, "ctrl_cost_weight": 0.0, "forward_reward_weight": 0.0}'
+    main(["eval", "--run", str(run_dir), "--episodes", "2", "--env-kwargs", zero])
+    assert "mean 0.00" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ('{"healthy_reward": 1', "--env-kwargs is not valid JSON"),
+        ("[1, 2]", "--env-kwargs must be a JSON object"),
+        ('{"bogus": 1}', "does not take the env argument(s) bogus (--env-kwargs); it takes: "),
+    ],
+)
+def test_bad_env_kwargs_are_a_clear_error_and_create_nothing(tmp_path, capsys, kwargs, message):
+    err = fail(crawler_args(tmp_path / "run", "--env-kwargs", kwargs), capsys)
+    assert message in err
+    if "bogus" in kwargs:
+        assert "healthy_z_range" in err  # lists what the env does accept
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_of_a_run_saved_before_a_field_existed(finished_run, tmp_path, capsys):
+    # A config.json written by an older turret lacks newer fields (here env_kwargs): on
+    # resume they count as their defaults, so the run is accepted, not refused.
+    old = tmp_path / "old"
+    for p in finished_run.rglob("*"):
+        if p.is_file():
+            (old / p.relative_to(finished_run)).parent.mkdir(parents=True, exist_ok=True)
+            (old / p.relative_to(finished_run)).write_bytes(p.read_bytes())
+    config = json.loads((old / "config.json").read_text())
+    del config["compare"]["run"]["env_kwargs"]
+    (old / "config.json").write_text(json.dumps(config))
+    before = rows(old)
+    main(train_args(old, "--resume"))  # no SystemExit
+    assert rows(old) == before
+    # ... but a non-default value for the missing field is a real difference
+    err = fail([*train_args(old, "--resume"), "--env-kwargs", '{"healthy_reward": 2.0}'], capsys)
+    assert "config differs" in err and "run.env_kwargs" in err

@@ -110,6 +110,8 @@ class TransferCommand:
 
     env: str
     """Target env id (any robot, see `turret robots`)."""
+    env_kwargs: str = ""
+    """Target env constructor arguments as a JSON object (see `turret train --help`)."""
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """A source policy: run directory of `turret train --method turret` or a zoo name
     (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
@@ -144,7 +146,8 @@ def transfer_command(cfg: TransferCommand) -> None:
         p_ramp_fraction=cfg.p_ramp_fraction, target=cfg.model,
     )  # fmt: skip
     run = RunConfig(
-        env=cfg.env, method="turret-transfer", total_timesteps=cfg.total_timesteps,
+        env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",
+        total_timesteps=cfg.total_timesteps,
         seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
     )  # fmt: skip
     _train(run, model)
@@ -164,6 +167,9 @@ class EvalConfig:
     """Sample actions instead of taking the distribution's mean."""
     env: str | None = None
     """Evaluate on this env instead of the one the policy was trained on."""
+    env_kwargs: str | None = None
+    """Env constructor arguments as a JSON object (default: those of training, unless --env
+    names another env)."""
 
 
 def eval_command(cfg: EvalConfig) -> None:
@@ -172,11 +178,23 @@ def eval_command(cfg: EvalConfig) -> None:
 
     from turret.algos.ppo import evaluate
     from turret.experiments.checkpoint import load_policy
+    from turret.experiments.config import parse_env_kwargs
 
     policy, meta = load_policy(cfg.run)
     env_id = cfg.env or meta["env"]["env_id"]
+    if cfg.env_kwargs is not None:
+        env_kwargs = parse_env_kwargs(cfg.env_kwargs)
+    else:
+        same_env = env_id == meta["env"]["env_id"]
+        env_kwargs = meta["env"].get("env_kwargs", {}) if same_env else {}
     returns = evaluate(
-        policy, env_id, meta["env"]["obs_mode"], cfg.episodes, cfg.seed, not cfg.stochastic
+        policy,
+        env_id,
+        meta["env"]["obs_mode"],
+        cfg.episodes,
+        cfg.seed,
+        not cfg.stochastic,
+        env_kwargs,
     )
     print(f"{env_id}: {meta['method']} after {meta.get('global_step', '?')} steps")
     print(

@@ -45,6 +45,8 @@ class EnvInfo:
     morphology: Morphology | None
     """The robot's graph (edges, node types); used by structured policies. ``None`` for an
     env without one (e.g. a plain gymnasium task), which only flat methods accept."""
+    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Env constructor arguments the env was made with (``RunConfig.env_kwargs``)."""
 
 
 @runtime_checkable

@@ -36,7 +36,7 @@ from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import CheckpointError, ConfigError, TurretError
 from turret.experiments.checkpoint import load_checkpoint, policy_meta, save_checkpoint, save_policy
-from turret.experiments.config import PPOConfig, RunConfig, to_dict, validate
+from turret.experiments.config import PPOConfig, RunConfig, field_defaults, to_dict, validate
 from turret.experiments.run_dir import RunDir, code_version
 
 log = logging.getLogger(__name__)
@@ -84,10 +84,13 @@ def train(
     # Envs and policy first: an unknown env or a bad model fails before the run dir is touched.
     envs = make_vec_env(cfg, spec)
     try:
-        info = env_info_of(envs, cfg.env)
+        info = env_info_of(envs, cfg.env, cfg.env_kwargs_dict)
         policy = build_policy(spec, info, model_cfg)
         full_config, compare = run_config_dict(cfg, spec, model_cfg)
-        run = RunDir.prepare(cfg.resolved_run_dir, full_config, resume=cfg.resume, compare=compare)
+        defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(model_cfg))}
+        run = RunDir.prepare(
+            cfg.resolved_run_dir, full_config, resume=cfg.resume, compare=compare, defaults=defaults
+        )
         optimizer = FlatAdam(
             policy, lr=p.learning_rate, eps=p.adam_eps, max_grad_norm=p.max_grad_norm
         )
@@ -326,13 +329,13 @@ def restore_training_state(
 
 def make_vec_env(cfg: RunConfig, spec: MethodSpec) -> VecEnv:
     """The run's envs: ``num_envs`` copies of ``cfg.env`` in ``spec.obs_mode``."""
-    fn = functools.partial(make_env, cfg.env, spec.obs_mode)
+    fn = functools.partial(make_env, cfg.env, spec.obs_mode, cfg.env_kwargs_dict)
     return VecEnv([fn] * cfg.num_envs, seed=cfg.seed, threads=cfg.env_threads)
 
 
-def env_info_of(envs: VecEnv, env_id: str) -> EnvInfo:
+def env_info_of(envs: VecEnv, env_id: str, env_kwargs: dict[str, Any] | None = None) -> EnvInfo:
     morphology = getattr(envs.envs[0].unwrapped, "morphology", None)
-    return EnvInfo(env_id, envs.obs_shape, envs.action_dim, morphology)
+    return EnvInfo(env_id, envs.obs_shape, envs.action_dim, morphology, dict(env_kwargs or {}))
 
 
 def build_policy(spec: MethodSpec, info: EnvInfo, model_cfg: Any) -> nn.Module:
@@ -362,15 +365,17 @@ def evaluate(
     episodes: int,
     seed: int = 0,
     deterministic: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> np.ndarray:
     """Undiscounted returns ``[episodes]``: one episode in each of ``episodes`` batched envs.
 
     Args:
         deterministic: Act with the distribution's mean instead of sampling.
+        env_kwargs: Env constructor arguments (as in training; see ``RunConfig.env_kwargs``).
     """
     if episodes < 1:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
-    envs = VecEnv([functools.partial(make_env, env_id, obs_mode)] * episodes, seed=seed)
+    envs = VecEnv([functools.partial(make_env, env_id, obs_mode, env_kwargs)] * episodes, seed=seed)
     obs = torch.from_numpy(envs.reset())
     returns = np.full(episodes, np.nan)
     running = np.zeros(episodes)

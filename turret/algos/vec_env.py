@@ -30,28 +30,48 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from turret.errors import TurretError, UnknownEnvError
+from turret.errors import ConfigError, TurretError, UnknownEnvError
 
 log = logging.getLogger(__name__)
 
 
-def make_env(env_id: str, obs_mode: str = "flat") -> gym.Env:
+def make_env(
+    env_id: str, obs_mode: str = "flat", env_kwargs: dict[str, Any] | None = None
+) -> gym.Env:
     """Builds one environment: ``turret.make``, else a plain gymnasium id (flat only).
 
     Gymnasium's passive env checker is left out: it only inspects the first reset and step,
     and its wrapper costs every step (the env tests run ``check_env`` on every robot).
 
+    Args:
+        env_kwargs: Constructor arguments (``healthy_z_range``, reward weights, ...).
+
     Raises:
         UnknownEnvError: neither turret nor gymnasium knows ``env_id``.
+        ConfigError: the env's constructor does not take one of ``env_kwargs``.
     """
     import turret
+    from turret.envs.registry import constructor_arguments
 
+    kwargs = dict(env_kwargs or {})
     try:
-        return turret.make(env_id, obs_mode=obs_mode, disable_env_checker=True)
-    except UnknownEnvError:
-        if obs_mode != "flat" or env_id not in gym.registry:
+        try:
+            return turret.make(env_id, obs_mode=obs_mode, disable_env_checker=True, **kwargs)
+        except UnknownEnvError:
+            if obs_mode != "flat" or env_id not in gym.registry:
+                raise
+        return gym.make(env_id, disable_env_checker=True, **kwargs)
+    except (TypeError, ValueError) as e:
+        if not kwargs or isinstance(e, TurretError):
             raise
-    return gym.make(env_id, disable_env_checker=True)
+        accepted = constructor_arguments(env_id)
+        bad = [k for k in kwargs if k not in accepted]
+        if bad:
+            raise ConfigError(
+                f"{env_id} does not take the env argument(s) {', '.join(bad)} (--env-kwargs); "
+                f"it takes: {', '.join(accepted) or 'none'}."
+            ) from e
+        raise ConfigError(f"{env_id}: the env rejected --env-kwargs {kwargs}: {e}") from e
 
 
 class StepResult(NamedTuple):

@@ -32,7 +32,7 @@ def rollout_omega(
             f"{run} holds a {meta.get('method')!r} policy; `turret omega` needs a run of "
             "`turret transfer` (method turret-transfer)."
         )
-    env = turret.make(meta["env"]["env_id"], obs_mode="graph")
+    env = turret.make(meta["env"]["env_id"], obs_mode="graph", **meta["env"].get("env_kwargs", {}))
     obs, _ = env.reset(seed=seed)
     omegas, total = [], 0.0
     with torch.no_grad():

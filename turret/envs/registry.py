@@ -9,6 +9,7 @@ path to any MJCF ``.xml`` file.
 from __future__ import annotations
 
 import difflib
+import inspect
 import os
 import re
 
@@ -110,6 +111,34 @@ def resolve(env_id: str) -> tuple[str, dict]:
         f"unknown env id {env_id!r}.{hint} Known robots: {', '.join(known)} "
         "(Centipede-n for any n >= 2), or a path to an MJCF .xml file."
     )
+
+
+def constructor_arguments(env_id: str) -> list[str]:
+    """Keyword arguments the env class behind ``env_id`` accepts (reward weights,
+    ``healthy_z_range``, ...), following ``**kwargs`` into its base classes.
+
+    ``env_id`` may also be a plain gymnasium id. Used to say what ``--env-kwargs`` may hold.
+    """
+    from turret.envs.locomotion import LocomotionEnv
+    from turret.envs.standard import STANDARD_ROBOTS
+
+    try:
+        gym_id, _ = resolve(env_id)
+        name = gym_id.removeprefix(f"{NAMESPACE}/").removesuffix("-v0")
+        cls = STANDARD_ROBOTS.get(name, LocomotionEnv)
+    except UnknownEnvError:
+        cls = gym.envs.registration.load_env_creator(gym.spec(env_id).entry_point)
+    skip = {"self", "model", "name", "obs_mode"}  # set by turret.make itself
+    names: list[str] = []
+    for klass in getattr(cls, "__mro__", (cls,)):
+        if klass is object or "__init__" not in vars(klass):
+            continue
+        params = inspect.signature(vars(klass)["__init__"]).parameters.values()
+        kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+        names += [p.name for p in params if p.kind in kinds and p.name not in {*skip, *names}]
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+            break
+    return names
 
 
 def make(env_id: str, obs_mode: str = "graph", **kwargs) -> gym.Env:

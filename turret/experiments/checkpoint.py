@@ -202,6 +202,7 @@ def policy_meta(method: str, model_config: Any, env_info: Any, obs_mode: str) ->
         "model_config": to_dict(model_config),
         "env": {
             "env_id": env_info.env_id,
+            "env_kwargs": dict(getattr(env_info, "env_kwargs", {})),
             "obs_mode": obs_mode,
             "obs_shape": list(env_info.obs_shape),
             "action_dim": env_info.action_dim,
@@ -238,7 +239,13 @@ def load_policy(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
     except KeyError as e:
         raise CheckpointError(f"checkpoint {path} lacks {e}; it is not a policy checkpoint") from e
     morphology = _morphology(env) if spec.obs_mode == "graph" else None
-    info = EnvInfo(env["env_id"], tuple(env["obs_shape"]), int(env["action_dim"]), morphology)
+    info = EnvInfo(
+        env["env_id"],
+        tuple(env["obs_shape"]),
+        int(env["action_dim"]),
+        morphology,
+        dict(env.get("env_kwargs", {})),
+    )
     policy = spec.factory(info, model_cfg)
     try:
         policy.load_state_dict(state["policy"], strict=True)
@@ -256,7 +263,7 @@ def _morphology(env: dict[str, Any]) -> Any:
         return Morphology.from_dict(env["morphology"])
     from turret.algos.vec_env import make_env
 
-    made = make_env(env["env_id"], env.get("obs_mode", "graph"))
+    made = make_env(env["env_id"], env.get("obs_mode", "graph"), env.get("env_kwargs"))
     try:
         return made.unwrapped.morphology
     finally:

@@ -9,6 +9,7 @@ and checkpoints.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import types
 import typing
@@ -70,6 +71,9 @@ class RunConfig:
 
     env: str = "Hopper"
     """Env id: a robot name (Hopper, Centipede-8, ...), a registered gymnasium id or an MJCF path."""
+    env_kwargs: str = ""
+    """Env constructor arguments as a JSON object, e.g. for your own MJCF robot
+    '{"healthy_z_range": [0.2, 1.0], "ctrl_cost_weight": 0.1}' (docs/robots.md)."""
     method: str = "ppo"
     """Training method (see ``turret.algos.policy.list_methods``)."""
     total_timesteps: int = 1_000_000
@@ -101,6 +105,11 @@ class RunConfig:
     )
 
     @property
+    def env_kwargs_dict(self) -> dict[str, Any]:
+        """``env_kwargs`` parsed (see ``parse_env_kwargs``)."""
+        return parse_env_kwargs(self.env_kwargs)
+
+    @property
     def steps_per_env(self) -> int:
         """Rollout length ``T`` of each env per update."""
         return self.ppo.steps_per_update // self.num_envs
@@ -117,8 +126,31 @@ class RunConfig:
         return Path("runs") / f"{safe_env}__{self.method}__s{self.seed}"
 
 
+def parse_env_kwargs(text: str) -> dict[str, Any]:
+    """``--env-kwargs`` JSON -> dict (``""`` -> ``{}``).
+
+    Raises:
+        ConfigError: not JSON, or not a JSON object.
+    """
+    if not text.strip():
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(
+            f"--env-kwargs is not valid JSON ({e}): {text!r}; pass an object such as "
+            """'{"healthy_z_range": [0.2, 1.0]}' (mind the shell quotes)"""
+        ) from e
+    if not isinstance(value, dict):
+        raise ConfigError(
+            f"--env-kwargs must be a JSON object of constructor arguments, got {text!r}"
+        )
+    return value
+
+
 def validate(cfg: RunConfig) -> None:
     """Raises ``ConfigError`` naming the first invalid value and how to fix it."""
+    cfg.env_kwargs_dict  # noqa: B018 (parses; raises on bad JSON)
     p = cfg.ppo
     positive = {
         "total_timesteps": cfg.total_timesteps,
@@ -164,6 +196,21 @@ def to_dict(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): to_dict(v) for k, v in obj.items()}
     return obj
+
+
+def field_defaults(cls: type) -> dict[str, Any]:
+    """JSON form of the default of every field of dataclass ``cls`` that has one.
+
+    Unlike ``to_dict(cls())`` this needs no valid instance (``TransferConfig`` has no
+    default sources).
+    """
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = to_dict(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = to_dict(f.default_factory())
+    return out
 
 
 def _convert(tp: Any, value: Any) -> Any:

@@ -64,9 +64,15 @@ def code_version() -> dict[str, Any]:
     return {"turret": turret.__version__, "git_commit": commit, "git_dirty": dirty}
 
 
-def config_differences(saved: Any, given: Any, prefix: str = "") -> list[str]:
-    """Human-readable ``key: saved vs given`` lines for every leaf that differs."""
+def config_differences(saved: Any, given: Any, prefix: str = "", defaults: Any = None) -> list[str]:
+    """Human-readable ``key: saved vs given`` lines for every leaf that differs.
+
+    A key that ``saved`` lacks (a config written before the field existed) counts as its
+    value in ``defaults`` (same nesting as ``given``), so old runs stay resumable.
+    """
     if isinstance(saved, dict) and isinstance(given, dict):
+        defaults = defaults if isinstance(defaults, dict) else {}
+        saved = {**{k: v for k, v in defaults.items() if k in given}, **saved}
         lines = []
         for key in sorted(set(saved) | set(given)):
             name = f"{prefix}.{key}" if prefix else key
@@ -75,7 +81,7 @@ def config_differences(saved: Any, given: Any, prefix: str = "") -> list[str]:
                     f"{name}: {saved.get(key, '(absent)')!r} (saved) vs {given.get(key, '(absent)')!r} (given)"
                 )
             else:
-                lines += config_differences(saved[key], given[key], name)
+                lines += config_differences(saved[key], given[key], name, defaults.get(key))
         return lines
     return [] if saved == given else [f"{prefix}: {saved!r} (saved) vs {given!r} (given)"]
 
@@ -93,7 +99,13 @@ class RunDir:
 
     @classmethod
     def prepare(
-        cls, path: str | Path, config: dict[str, Any], *, resume: bool, compare: dict[str, Any]
+        cls,
+        path: str | Path,
+        config: dict[str, Any],
+        *,
+        resume: bool,
+        compare: dict[str, Any],
+        defaults: dict[str, Any] | None = None,
     ) -> RunDir:
         """Creates a fresh run directory or checks one to resume; writes nothing on error.
 
@@ -103,6 +115,8 @@ class RunDir:
             resume: Continue an existing run instead of starting one.
             compare: The result-relevant part of the config; on resume it must equal the
                 same part of the saved ``config.json`` (key ``"compare"``).
+            defaults: ``compare`` of the default config: what a key missing from an older
+                saved config stands for.
 
         Raises:
             ConfigError: fresh start in a non-empty directory, or resume with a different
@@ -118,7 +132,7 @@ class RunDir:
                 saved = json.loads(run.config_path.read_text())
             except json.JSONDecodeError as e:
                 raise CheckpointError(f"{run.config_path} is not valid JSON ({e})") from e
-            diffs = config_differences(saved.get("compare"), compare)
+            diffs = config_differences(saved.get("compare"), compare, defaults=defaults)
             if diffs:
                 raise ConfigError(
                     f"--resume: the config differs from {run.config_path}:\n  "

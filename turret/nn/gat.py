@@ -28,16 +28,35 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+EXP_FLOOR = -80.0
+"""Lowest argument ``softmax`` passes to ``exp``: ``exp(-80) = 1.8e-35`` is still a normal
+float, so nothing downstream meets denormals (see ``softmax``)."""
 
-def softmax(x: Tensor) -> Tensor:
-    """Softmax over the last dim, as ``exp(x - max) / sum``.
 
-    Same values as ``torch.softmax(x, -1)`` (to float rounding), but on this project's CPU
-    build that kernel takes ~550 us forward on ``[64, 4, 11, 11]`` rows of 11, while these
-    three ops take ~95 us (fwd+bwd 840 -> 280 us), and attention rows here are that short.
-    Rows must hold at least one finite entry (self loops guarantee it).
+def softmax(x: Tensor, bias: Tensor | None = None) -> Tensor:
+    """Masked softmax over the last dim: ``softmax(x + bias)`` with exact zeros where
+    ``bias`` is ``-inf``.
+
+    Same values as ``torch.softmax(x + bias, -1)`` to float rounding, computed so that the
+    CPU never leaves its fast paths. Measured on this project's CPU build (one thread,
+    ``[64, 4, 23, 23]``): ``exp`` takes 22 us on ordinary inputs but 360 us when entries
+    are ``-inf`` and 5 ms when its results are denormal (inputs below -87.3, which a
+    peaked attention row produces), and arithmetic on denormals is 20x slower again. So
+    the shifted scores are clamped at ``EXP_FLOOR`` (weights below ``exp(-80)`` relative to
+    the row's largest are far under float precision) and masked entries are zeroed by a
+    multiply, not by ``exp(-inf)``. ``torch.softmax`` has the same slow paths.
+
+    Args:
+        x: Scores ``[..., N]``.
+        bias: Additive mask broadcastable to ``x`` (``0`` keep, ``-inf`` drop), or None.
+            Every row must keep at least one entry (self loops guarantee it in ``P``).
     """
-    e = (x - x.detach().amax(-1, keepdim=True)).exp()
+    if bias is not None:
+        x = x + bias
+    z = x - x.detach().amax(-1, keepdim=True)
+    e = z.clamp_min(EXP_FLOOR).exp()
+    if bias is not None:
+        e = e * (bias != -math.inf).to(e.dtype)
     return e / e.sum(-1, keepdim=True)
 
 
@@ -170,7 +189,7 @@ class DenseGATConv(nn.Module):
         a_src = a_src.transpose(1, 2)  # [B, H, N]: score of u as a source
         a_dst = a_dst.transpose(1, 2)  # [B, H, N]: score of v as a target
         e = F.leaky_relu(a_dst.unsqueeze(-1) + a_src.unsqueeze(-2), self.negative_slope)
-        alpha = softmax(e + _head_bias(adj, e.dtype))  # [B, H, N(v), N(u)]
+        alpha = softmax(e, _head_bias(adj, e.dtype))  # [B, H, N(v), N(u)]
         out = torch.matmul(alpha, x_j)  # [B, H, N, C]
         out = out.transpose(1, 2).reshape(B, N, H * C) if self.concat else out.mean(1)
         if self.bias is not None:
@@ -223,7 +242,8 @@ class MeanAggregation(nn.Module):
     def forward(
         self, x: Tensor, adj: Tensor, return_attention_weights: bool = False
     ) -> Tensor | tuple[Tensor, Tensor]:
-        weights = torch.softmax(attention_bias(adj, x.dtype), dim=-1)  # 1/|N(v)| on edges
+        keep = (attention_bias(adj, x.dtype) == 0).to(x.dtype)
+        weights = keep / keep.sum(-1, keepdim=True)  # 1/|N(v)| on edges, exactly 0 elsewhere
         out = torch.matmul(weights, self.lin(x))
         if not return_attention_weights:
             return out

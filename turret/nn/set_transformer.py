@@ -29,8 +29,6 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from turret.nn.gat import softmax
-
 
 def key_padding_bias(mask: Tensor | None, dtype: torch.dtype = torch.float32) -> Tensor | None:
     """``mask [B, N]`` (True = real) -> additive bias ``[B, 1, 1, N]`` (0 / -inf), or None."""
@@ -67,13 +65,18 @@ class MAB(nn.Module):
         self.ln1 = nn.LayerNorm(dim) if layer_norm else nn.Identity()
 
     def _heads(self, t: Tensor, n: int) -> tuple[Tensor, ...]:
-        """``[B, N, n*d] -> n`` contiguous ``[B, h, N, d/h]`` (one copy for all of them)."""
+        """``[B, N, n*d] -> n`` strided views ``[B, h, N, d/h]`` (no copy)."""
         B, N, _ = t.shape
-        t = t.view(B, N, n, self.heads, self.dim // self.heads).permute(2, 0, 3, 1, 4)
-        return t.contiguous().unbind(0)
+        return t.view(B, N, n, self.heads, self.dim // self.heads).permute(2, 0, 3, 1, 4).unbind(0)
 
     def multihead(self, X: Tensor, Y: Tensor | None, key_bias: Tensor | None = None) -> Tensor:
-        """``Multihead(X, Y, Y)``; ``Y=None`` means self-attention (one fused projection)."""
+        """``Multihead(X, Y, Y)``; ``Y=None`` means self-attention (one fused projection).
+
+        The attention itself is ``scaled_dot_product_attention`` (the same
+        ``softmax(q k^T / sqrt(d/h) + key_bias) v``): its fused CPU kernel never stores the
+        ``[B, h, Nq, Nk]`` scores and reads the strided head views directly, 1.6x faster
+        forward+backward than matmul-softmax-matmul at ``[64, 4, 23, 16]``.
+        """
         d = self.dim
         w, b = self.in_proj.weight, self.in_proj.bias
         if Y is None:
@@ -81,10 +84,7 @@ class MAB(nn.Module):
         else:
             (q,) = self._heads(F.linear(X, w[:d], b[:d]), 1)
             k, v = self._heads(F.linear(Y, w[d:], b[d:]), 2)
-        scores = torch.matmul(q, k.transpose(-1, -2)) * (1.0 / math.sqrt(d // self.heads))
-        if key_bias is not None:
-            scores = scores + key_bias
-        out = torch.matmul(softmax(scores), v)  # [B, h, Nq, d/h]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias)  # [B, h, Nq, d/h]
         B, _, Nq, _ = out.shape
         return self.out_proj(out.transpose(1, 2).reshape(B, Nq, d))
 

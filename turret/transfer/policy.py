@@ -57,6 +57,7 @@ class TransferPolicy(nn.Module):
         source_names: One label per source, for metrics and plots.
         cfg: Transfer settings (schedule, weighting).
         env_id: The target env id (used only by the performance weighting's rollouts).
+        env_kwargs: The target env's constructor arguments (for the same rollouts).
 
     Shapes: raw observations ``[B, N, F]`` of the target robot.
     """
@@ -68,6 +69,7 @@ class TransferPolicy(nn.Module):
         source_names: list[str],
         cfg: TransferConfig,
         env_id: str,
+        env_kwargs: dict | None = None,
     ):
         super().__init__()
         self.target = target
@@ -78,6 +80,7 @@ class TransferPolicy(nn.Module):
         self.source_names = list(source_names)
         self.cfg = cfg
         self.env_id = env_id
+        self.env_kwargs = dict(env_kwargs or {})
         self.obs_normalizer = target.obs_normalizer
         bias = graph_bias(adjacency_tensor(target.morphology))
         self.register_buffer("bias", bias, persistent=False)
@@ -215,7 +218,7 @@ class TransferPolicy(nn.Module):
         import turret
 
         if self._eval_env is None:
-            self._eval_env = turret.make(self.env_id, obs_mode="graph")
+            self._eval_env = turret.make(self.env_id, obs_mode="graph", **self.env_kwargs)
         returns = []
         S = len(self.sources)
         for i in range(S):

@@ -81,7 +81,7 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
         check_compatible(target, policy, src)
         sources.append(policy)
         names.append(meta["env"]["env_id"])
-    return TransferPolicy(target, sources, names, cfg, env_info.env_id)
+    return TransferPolicy(target, sources, names, cfg, env_info.env_id, env_info.env_kwargs)
 
 
 register_method(
