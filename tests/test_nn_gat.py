@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from turret.nn.gat import DenseGATConv, MeanAggregation, attention_bias
+from turret.nn.gat import DenseGATConv, MeanAggregation, attention_bias, neighbour_table
 
 torch_geometric = pytest.importorskip("torch_geometric")  # test-only dependency
 from torch_geometric.nn import GATConv  # noqa: E402
@@ -157,3 +157,29 @@ def test_repr_and_reset():
     layer.reset_parameters()
     assert layer.bias is not None and (layer.bias == 0).all()
     assert repr(MeanAggregation(3, 5)) == "MeanAggregation(3, 5)"
+
+
+def test_neighbour_table_of_a_hand_made_graph():
+    # path 0-1-2 plus self loops: node 1 has three senders, nodes 0 and 2 two each
+    adj = torch.tensor([[1, 1, 0], [1, 1, 1], [0, 1, 1]], dtype=torch.bool)
+    table = neighbour_table(adj)
+    assert table.index.shape == (3, 3) and table.bias.shape == (3, 3)
+    for v in range(3):
+        real = {int(u) for u, b in zip(table.index[v], table.bias[v], strict=True) if b == 0}
+        assert real == set(torch.nonzero(adj[v]).flatten().tolist())
+        assert (table.bias[v] == -math.inf).sum() == 3 - adj[v].sum()
+    assert torch.equal(neighbour_table(attention_bias(adj)).bias, table.bias)  # float mask too
+
+
+def test_gat_on_a_table_equals_gat_on_the_mask_for_different_graphs_per_sample():
+    gen = torch.Generator().manual_seed(3)
+    conv = DenseGATConv(6, 4, heads=2)
+    x = torch.randn(3, 7, 6, generator=gen)
+    adj = torch.stack([random_tree_adjacency(7, gen) for _ in range(3)])  # [B, N, N]
+    out, alpha = conv(x, adj, return_attention_weights=True)
+    table_out, table_alpha = conv(x, neighbour_table(adj), return_attention_weights=True)
+    torch.testing.assert_close(table_out, out)
+    torch.testing.assert_close(table_alpha, alpha)
+    for b in range(3):  # each sample on its own graph gives the same rows
+        torch.testing.assert_close(conv(x[b : b + 1], adj[b]), out[b : b + 1])
+    assert torch.all(alpha.transpose(0, 1)[:, ~adj] == 0)

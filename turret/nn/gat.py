@@ -2,9 +2,11 @@
 
 ``DenseGATConv`` is the graph attention layer of Velickovic et al. (2018), "Graph Attention
 Networks", in the form used by TURRET (paper eq. for ``alpha_vu^{k+1}``, SPEC §3), computed
-densely: a robot graph has at most a few dozen nodes, so attention over a ``[B, H, N, N]``
-tensor with a fixed neighbour mask is faster on a CPU than scatter-based message passing
-(see ``docs/structured_policy.md``). It follows torch_geometric's ``GATConv`` conventions
+over a padded neighbour table: a robot graph has at most a few dozen nodes and every node
+a handful of neighbours (at most 5 in every shipped robot), so the scores and their softmax
+live in a small ``[B, H, N, D]`` tensor (``D`` = largest neighbourhood) and only the final
+weighted sum uses a dense ``[B, H, N, N]`` matmul. On a CPU this beats both scatter-based
+message passing and fully dense masked attention (see ``docs/structured_policy.md``). It follows torch_geometric's ``GATConv`` conventions
 (argument names, parameter names ``lin``/``att_src``/``att_dst``/``bias``, glorot init) and
 matches it numerically (``tests/test_nn_gat.py``). Subscript ``_i``/``v`` is the target
 node, ``_j``/``u`` the source (neighbour) node.
@@ -17,12 +19,14 @@ Masks: every layer takes ``adj``, either a bool ``[N, N]`` / ``[B, N, N]`` neigh
 (``adj[v, u]`` True when ``u`` sends to ``v``; it must contain self loops so no row is
 empty) or the equivalent float additive mask from ``attention_bias(adj)`` (``0`` on edges,
 ``-inf`` elsewhere), which callers compute once per forward pass and pass to every layer.
+``DenseGATConv`` also takes the ``NeighbourTable`` of such a mask (``Propagation`` builds it
+once for all ``K`` layers).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -95,10 +99,27 @@ def graph_bias(adjacency: Tensor, node_mask: Tensor | None = None) -> Tensor:
     return attention_bias(adj | eye)
 
 
-def _head_bias(adj: Tensor, dtype: torch.dtype) -> Tensor:
-    """``[N, N]`` or ``[B, N, N]`` mask -> additive mask broadcastable to ``[B, H, N, N]``."""
-    bias = attention_bias(adj, dtype)
-    return bias.unsqueeze(-3) if bias.dim() == 3 else bias
+class NeighbourTable(NamedTuple):
+    """A neighbour mask as a padded table: row ``v`` lists the ``D`` senders ``u`` of ``v``.
+
+    ``D`` is the largest number of senders (self loop included) of any node; shorter rows
+    are padded with other node indices whose ``bias`` is ``-inf``.
+    """
+
+    index: Tensor
+    """Long ``[N, D]`` (one graph for the batch) or ``[B, N, D]``: sender node indices."""
+    bias: Tensor
+    """Float, same shape: ``0`` for a real neighbour, ``-inf`` for padding."""
+
+
+def neighbour_table(adj: Tensor) -> NeighbourTable:
+    """The ``NeighbourTable`` of a bool ``[N, N]`` / ``[B, N, N]`` mask or its float bias."""
+    keep = attention_bias(adj) == 0
+    width = int(keep.sum(-1).max())
+    # topk over 0/1 puts a row's neighbours first; the rest are padding (value 0).
+    values, index = keep.to(torch.float32).topk(width, dim=-1)
+    bias = torch.zeros_like(values).masked_fill_(values == 0, -math.inf)
+    return NeighbourTable(index, bias)
 
 
 def _glorot(t: Tensor) -> None:
@@ -122,7 +143,9 @@ class DenseGATConv(nn.Module):
 
     No nonlinearity is applied here (as in PyG); ``P`` applies ELU after each layer.
     All heads come from one matmul: ``a_src^h W^h`` and ``a_dst^h W^h`` are folded into
-    the projection, so ``x`` is read once for features and both attention scores.
+    the projection, so ``x`` is read once for features and both attention scores. Scores
+    and softmax are computed only over each node's neighbours (``NeighbourTable``), then
+    scattered into a dense ``alpha`` for one batched matmul with the messages.
 
     Args:
         in_channels: Width of the input node features.
@@ -134,7 +157,8 @@ class DenseGATConv(nn.Module):
         bias: Add a learnable bias to the output.
 
     Shapes:
-        - input: ``x [B, N, in_channels]``, ``adj [N, N]`` or ``[B, N, N]`` (see module doc)
+        - input: ``x [B, N, in_channels]``, ``adj [N, N]`` or ``[B, N, N]`` or its
+          ``NeighbourTable`` (see module doc)
         - output: ``[B, N, H * out_channels]`` (concat) or ``[B, N, out_channels]``; with
           ``return_attention_weights`` also ``alpha [B, H, N, N]`` (``alpha[b, h, v, u]``,
           rows sum to 1 over neighbours, exactly 0 elsewhere).
@@ -188,8 +212,20 @@ class DenseGATConv(nn.Module):
         x_j = x_j.view(B, N, H, C).transpose(1, 2)  # [B, H, N, C]
         a_src = a_src.transpose(1, 2)  # [B, H, N]: score of u as a source
         a_dst = a_dst.transpose(1, 2)  # [B, H, N]: score of v as a target
-        e = F.leaky_relu(a_dst.unsqueeze(-1) + a_src.unsqueeze(-2), self.negative_slope)
-        alpha = softmax(e, _head_bias(adj, e.dtype))  # [B, H, N(v), N(u)]
+        index, bias = adj if isinstance(adj, NeighbourTable) else neighbour_table(adj)
+        D = index.shape[-1]
+        if index.dim() == 2:  # one graph for the whole batch
+            a_src_nb = a_src[..., index]  # [B, H, N, D]: score of each sender of v
+            scatter_index = index.expand(B, H, N, D)
+        else:
+            scatter_index = index.unsqueeze(1).expand(B, H, N, D)
+            a_src_nb = a_src.unsqueeze(-2).expand(B, H, N, N).gather(-1, scatter_index)
+            bias = bias.unsqueeze(1)
+        e = F.leaky_relu(a_dst.unsqueeze(-1) + a_src_nb, self.negative_slope)
+        alpha_nb = softmax(e, bias)  # [B, H, N(v), D]
+        # scatter_add, not scatter: padding repeats indices with weight 0 and must not
+        # overwrite a real neighbour's weight.
+        alpha = x_j.new_zeros(B, H, N, N).scatter_add(-1, scatter_index, alpha_nb)
         out = torch.matmul(alpha, x_j)  # [B, H, N, C]
         out = out.transpose(1, 2).reshape(B, N, H * C) if self.concat else out.mean(1)
         if self.bias is not None:
@@ -291,6 +327,8 @@ class Propagation(nn.Module):
         self, h: Tensor, bias: Tensor, return_attention_weights: bool = False
     ) -> Tensor | tuple[Tensor, list[Tensor]]:
         alphas = []
+        if isinstance(self.layers[0], DenseGATConv):
+            bias = neighbour_table(bias)  # once for all K layers
         for layer in self.layers:
             if return_attention_weights:
                 h, alpha = layer(h, bias, return_attention_weights=True)
