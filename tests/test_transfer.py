@@ -91,6 +91,26 @@ def test_transfer_weights_sum_to_one_and_nearest_wins():
         transfer_weights(s_emb, srcs[:, :5])
 
 
+def test_omega_temperature_by_hand_and_sharpening():
+    s_emb = torch.tensor([[0.0, 0.0]])
+    srcs = torch.tensor([[[1.0, 0.0]], [[0.0, 2.0]]])  # squared distances 1 and 4
+    omega = transfer_weights(s_emb, srcs, eps=0.0, temperature=0.1)  # logits 10 and 2.5
+    e1, e2 = math.exp(10.0), math.exp(2.5)
+    assert omega[0].tolist() == pytest.approx([e1 / (e1 + e2), e2 / (e1 + e2)])
+    # tau = 1 is exactly the paper's omega; far-apart embeddings: nearly uniform unless tau
+    far = srcs * 15  # d^2 = 225 and 900, as in the demo
+    paper = transfer_weights(s_emb, far)
+    assert torch.equal(paper, transfer_weights(s_emb, far, temperature=1.0))
+    assert entropy(paper).item() > math.log(2) - 1e-4
+    sharp = transfer_weights(s_emb, far, temperature=0.1 / 225)  # logits 10 and 2.5 again
+    assert entropy(sharp).item() < entropy(paper).item() - 0.1 and sharp[0, 0] > 0.8
+
+
+def test_omega_temperature_must_be_positive():
+    with pytest.raises(ConfigError, match="omega_temperature must be positive"):
+        TransferConfig(sources=("x",), omega_temperature=0.0)
+
+
 def test_lateral_mix_by_hand():
     z = torch.tensor([[1.0, -1.0]])
     z_src = torch.tensor([[[2.0, 0.0]], [[4.0, 2.0]]])

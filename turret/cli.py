@@ -131,6 +131,8 @@ class TransferCommand:
     """Target independence p at the start of training."""
     p_ramp_fraction: float = 0.5
     """Fraction of training over which p rises linearly to 1 (then sources are dropped)."""
+    omega_temperature: float = 1.0
+    """omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller sharpens (docs/transfer.md)."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The target's structured network (``--propagation mean``: "w/o attention")."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -143,7 +145,8 @@ def transfer_command(cfg: TransferCommand) -> None:
 
     model = TransferConfig(
         sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
-        p_ramp_fraction=cfg.p_ramp_fraction, target=cfg.model,
+        p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
+        target=cfg.model,
     )  # fmt: skip
     run = RunConfig(
         env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",

@@ -26,6 +26,9 @@ class TransferConfig:
     no longer evaluated and the policy is the plain target network."""
     eps: float = 1e-8
     """Added to squared embedding distances before inverting them."""
+    omega_temperature: float = 1.0
+    """``distance`` weighting: omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller
+    sharpens omega when embeddings are far apart (an extension, docs/transfer.md)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -44,6 +47,11 @@ class TransferConfig:
         if self.weighting not in ("distance", "performance"):
             raise ConfigError(
                 f"weighting must be 'distance' or 'performance', got {self.weighting!r}"
+            )
+        if not self.omega_temperature > 0:
+            raise ConfigError(
+                f"omega_temperature must be positive, got {self.omega_temperature}; "
+                "1 is the paper's omega"
             )
         if not 0.0 <= self.p_start <= 1.0:
             raise ConfigError(f"p_start must be in [0, 1], got {self.p_start}")

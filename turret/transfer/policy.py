@@ -159,7 +159,9 @@ class TransferPolicy(nn.Module):
     def _omega(self, s_emb: Tensor, s_emb_sources: Tensor) -> Tensor:
         if self.cfg.weighting == "performance":
             return self.perf_omega.expand(s_emb.shape[0], -1)
-        return transfer_weights(s_emb.detach(), s_emb_sources, self.cfg.eps)
+        return transfer_weights(
+            s_emb.detach(), s_emb_sources, self.cfg.eps, self.cfg.omega_temperature
+        )
 
     @torch.no_grad()
     def omega(self, obs: Tensor) -> Tensor:

@@ -2,13 +2,18 @@
 
 Pure functions of tensors:
 
-    omega_i   = softmax_i( 1 / (||s_emb - s_emb_i||^2 + eps) )          transfer_weights
+    omega_i   = softmax_i( 1 / (tau * (||s_emb - s_emb_i||^2 + eps)) )  transfer_weights
     z^j      <- p * z^j + (1 - p) * sum_i omega_i * z_i^j                lateral_mix
     p(t)      = p_start + (1 - p_start) * min(1, t / (ramp * T))          p_schedule
 
 and the "w/o distance" ablation's weights, a softmax over each source's average return
 on the target (CAT, You et al. 2022), standardised so that the weights do not depend on
 the reward scale (``performance_weights``).
+
+``tau`` is 1 in the paper (the default). It is an opt-in extension: when the embeddings
+are far apart (``d^2`` of 100 or more, as in the demo) the logits ``1/d^2`` are all near 0
+and omega is uniform whatever the distances; a ``tau`` of the order of ``1/d^2`` restores
+the contrast. See docs/transfer.md.
 """
 
 from __future__ import annotations
@@ -19,13 +24,16 @@ import torch
 from torch import Tensor
 
 
-def transfer_weights(s_emb: Tensor, s_emb_sources: Tensor, eps: float = 1e-8) -> Tensor:
+def transfer_weights(
+    s_emb: Tensor, s_emb_sources: Tensor, eps: float = 1e-8, temperature: float = 1.0
+) -> Tensor:
     """Per-state source weights from embedding distances.
 
     Args:
         s_emb: Target embeddings ``[B, D]``.
         s_emb_sources: Each source's embedding of the same states ``[S, B, D]``.
         eps: Keeps ``1 / d^2`` finite when a source's embedding equals the target's.
+        temperature: ``tau`` (1 = the paper); smaller sharpens omega.
 
     Returns:
         ``omega [B, S]``: non-negative, sums to 1 over sources; the nearest source gets the
@@ -37,7 +45,7 @@ def transfer_weights(s_emb: Tensor, s_emb_sources: Tensor, eps: float = 1e-8) ->
             f"{tuple(s_emb_sources.shape)}"
         )
     sq_dist = (s_emb.unsqueeze(0) - s_emb_sources).pow(2).sum(-1)  # [S, B]
-    return torch.softmax(1.0 / (sq_dist + eps), dim=0).transpose(0, 1)
+    return torch.softmax(1.0 / (temperature * (sq_dist + eps)), dim=0).transpose(0, 1)
 
 
 def lateral_mix(z: Tensor, z_sources: Tensor, omega: Tensor, p: float) -> Tensor:
