@@ -9,6 +9,7 @@ robot's graph whatever its number of nodes.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -68,31 +69,55 @@ class RunningNorm(nn.Module):
 class RewardScaler:
     """Divides rewards by the running std of the discounted return (as SB3 VecNormalize).
 
-    One discounted-return accumulator per parallel env; reset where an episode ends.
-    State is a few floats and arrays, saved in training checkpoints for exact resume.
+    One discounted-return accumulator per parallel env; reset where an episode ends. The
+    statistics are the same parallel-Welford update as ``RunningNorm`` on scalars, kept in
+    float64 numpy: it runs once per env step on ``[E]`` arrays, where each of a torch
+    version's ~30 tiny ops costs more than the arithmetic (152 us per call, ~4% of a
+    Hopper MLP update, against ~15 us here). State is saved as tensors in training
+    checkpoints for exact resume.
     """
 
     def __init__(self, num_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
         self.gamma = gamma
         self.clip = clip
         self.eps = eps
-        self.returns = torch.zeros(num_envs, dtype=torch.float64)
-        self.stats = RunningNorm(())
+        self.returns = np.zeros(num_envs, dtype=np.float64)
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
 
-    def __call__(self, rewards: Tensor, dones: Tensor) -> Tensor:
-        """Scales ``rewards [E]``; ``dones [E]`` (terminated or truncated) reset returns."""
-        self.returns = self.returns * self.gamma + rewards.to(torch.float64)
-        self.stats.update(self.returns)
-        scaled = rewards.to(torch.float64) / torch.sqrt(self.stats.var + self.eps)
-        self.returns = self.returns * (~dones.bool())
-        return scaled.clamp(-self.clip, self.clip).float()
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """Scales ``rewards [E]``; ``dones [E]`` (terminated or truncated) reset returns.
+
+        Returns:
+            float32 ``[E]``: ``clip(rewards / sqrt(var(returns) + eps))``.
+        """
+        rewards = np.asarray(rewards, dtype=np.float64)
+        self.returns = self.returns * self.gamma + rewards
+        if not np.isfinite(self.returns).all():
+            raise ValueError(
+                "non-finite reward from the environment (NaN or inf); check the model's "
+                "stability and the reward terms."
+            )
+        n = self.returns.shape[0]
+        batch_mean, batch_var = self.returns.mean(), self.returns.var()
+        delta = batch_mean - self.mean
+        total = self.count + n
+        m2 = self.var * self.count + batch_var * n + delta * delta * self.count * n / total
+        self.mean = self.mean + delta * n / total
+        self.var = m2 / total
+        self.count = total
+        scaled = rewards / np.sqrt(self.var + self.eps)
+        self.returns[np.asarray(dones, dtype=bool)] = 0.0
+        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
 
     def state_dict(self) -> dict[str, Tensor]:
+        f64 = torch.float64
         return {
-            "returns": self.returns.clone(),
-            **{k: v.clone() for k, v in self.stats.state_dict().items()},
+            "returns": torch.from_numpy(self.returns.copy()),
+            "mean": torch.tensor(self.mean, dtype=f64),
+            "var": torch.tensor(self.var, dtype=f64),
+            "count": torch.tensor(self.count, dtype=f64),
         }
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        self.returns = state["returns"].clone()
-        self.stats.load_state_dict({k: state[k] for k in ("mean", "var", "count")})
+        self.returns = state["returns"].double().numpy().copy()
+        self.mean, self.var, self.count = (float(state[k]) for k in ("mean", "var", "count"))

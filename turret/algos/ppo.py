@@ -162,9 +162,12 @@ def train(
                     actions_buf[t] = action
                     step = envs.step(action.numpy())
                     next_obs_buf[t] = torch.from_numpy(step.next_obs)
-                    dones = torch.from_numpy(step.terminated | step.truncated)
-                    rewards = torch.from_numpy(step.rewards)
-                    rewards_buf[t] = reward_scaler(rewards, dones) if p.norm_reward else rewards
+                    done_np = step.terminated | step.truncated
+                    dones = torch.from_numpy(done_np)
+                    rewards = (
+                        reward_scaler(step.rewards, done_np) if p.norm_reward else step.rewards
+                    )
+                    rewards_buf[t] = torch.from_numpy(rewards)
                     terminated_buf[t] = torch.from_numpy(step.terminated)
                     dones_buf[t] = dones
                     ep_returns += step.episode_returns.tolist()
