@@ -148,6 +148,32 @@ def test_sigkill_and_resume_equals_uninterrupted(tmp_path):
     assert rows(killed) == rows(tmp_path / "full")
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_stop_at_an_update_with_a_checkpoint_and_resume_exactly(tmp_path, sig):
+    # checkpoint_every 100: without the graceful stop the last checkpoint would be none
+    steps, every = 10 * 256, ["--checkpoint-every", "100"]
+    main([*train_args(tmp_path / "full", steps=steps), *every])
+    stopped = tmp_path / "stopped"
+    cmd = [sys.executable, "-m", "turret.cli", *train_args(stopped, steps=steps), *every]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (stopped / "metrics.csv").exists() and len(rows(stopped)) >= 2:
+            proc.send_signal(sig)
+            break
+        time.sleep(0.02)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig.value, out
+    assert "continue with --resume" in out
+    done = len(rows(stopped))
+    assert 2 <= done < 10, "the run finished before it could be stopped"
+    # the checkpoint is of the update where it stopped, not of an earlier one
+    latest = json.loads((stopped / "checkpoints" / "latest.json").read_text())
+    assert f"update_{done:06d}" in json.dumps(latest)
+    main([*train_args(stopped, "--resume", steps=steps), *every])
+    assert rows(stopped) == rows(tmp_path / "full")
+
+
 def test_resume_repairs_a_half_written_model_and_removes_temp_files(tmp_path):
     from turret.experiments.checkpoint import load_policy
 

@@ -271,3 +271,20 @@ def test_learns_inverted_pendulum(tmp_path):
     result = train(cfg)
     returns = evaluate(result.policy, "InvertedPendulum-v5", "flat", episodes=5, seed=100)
     assert returns.mean() > 500, returns
+
+
+def test_stop_requests_turn_signals_into_a_flag_and_restore_handlers():
+    import os
+    import signal
+
+    from turret.algos.stop import StopRequests, TrainingStopped
+
+    before = signal.getsignal(signal.SIGTERM)
+    with StopRequests() as stop:
+        assert not stop.requested
+        os.kill(os.getpid(), signal.SIGTERM)  # would end the test process without a handler
+        assert stop.requested and stop.signal == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):  # a Ctrl-C after a stop request aborts
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert TrainingStopped("SIGINT").exit_code == 130

@@ -23,6 +23,7 @@ from typing import Annotated, Any, Literal, Union
 
 import tyro
 
+from turret.algos.stop import TrainingStopped
 from turret.errors import ConfigError, TurretError
 from turret.experiments.config import PPOConfig, RunConfig
 from turret.experiments.demo import DemoConfig
@@ -93,10 +94,14 @@ def _train(run: RunConfig, model_cfg: Any) -> None:
     last = result.metrics[-1] if result.metrics else None
     if last is not None:
         print(
-            f"done: {last['global_step']} steps, last episodic return "
-            f"{last['charts/episodic_return']:.1f}"
+            f"{'stopped' if result.stopped_by else 'done'}: {last['global_step']} steps, "
+            f"last episodic return {last['charts/episodic_return']:.1f}"
         )
     print(f"run directory: {result.run_dir.path}")
+    if result.stopped_by:
+        print(f"stopped by {result.stopped_by} with a checkpoint; continue with --resume")
+        # Non-zero so that a script running several trainings in a row stops too.
+        sys.exit(TrainingStopped(result.stopped_by).exit_code)
 
 
 def train_command(cfg: TrainCommand) -> None:
@@ -302,6 +307,9 @@ def demo_command(cfg: DemoConfig) -> None:
 
     try:
         summary, png = run_demo(cfg, progress)
+    except TrainingStopped as e:
+        print(f"demo {e} with a checkpoint; run `turret demo` again to continue")
+        sys.exit(e.exit_code)
     finally:
         for bar in bars.values():
             bar.close()

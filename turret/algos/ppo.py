@@ -13,7 +13,8 @@ choices (SPEC §5):
 - Truncated episodes are bootstrapped from the real final observation, terminated ones
   are not (``compute_gae``).
 - Checkpoints at update boundaries hold the whole training state, envs included, so a
-  resumed run continues bit for bit.
+  resumed run continues bit for bit. Ctrl-C or SIGTERM stop the run after the update in
+  progress, with a checkpoint of that point (``turret.algos.stop``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
 from turret.algos.policy import EnvInfo, MethodSpec, Policy, evaluate_actions, get_method
 from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_loss
+from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import CheckpointError, ConfigError, TurretError
 from turret.experiments.checkpoint import load_checkpoint, policy_meta, save_checkpoint, save_policy
@@ -53,6 +55,8 @@ class TrainResult:
     policy: nn.Module
     metrics: list[dict[str, Any]]
     """Rows logged by this call (a resumed call returns only its own rows)."""
+    stopped_by: str | None = None
+    """Name of the signal (SIGINT, SIGTERM) that stopped the run early, or None."""
 
 
 def train(
@@ -140,7 +144,9 @@ def train(
     rows: list[dict[str, Any]] = []
     global_step = progress["global_step"]
     session_start, session_step = time.perf_counter(), global_step
+    stop = StopRequests()
     try:
+        stop.install()
         for update in range(progress["update"], cfg.num_updates):
             lr = (
                 p.learning_rate * (1.0 - update / cfg.num_updates)
@@ -252,7 +258,8 @@ def train(
                 callback(row)
 
             # ---- checkpoint (policy for eval, then the full training state)
-            if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.num_updates:
+            last = update + 1 == cfg.num_updates
+            if (update + 1) % cfg.checkpoint_every == 0 or last or stop.requested:
                 done = {"update": update + 1, "global_step": global_step, "elapsed": row["time"]}
                 save_policy(run.model_stem, policy, {**meta, **done})
                 stem = run.checkpoint_stem(update + 1)
@@ -261,10 +268,19 @@ def train(
                     stem, state, {"kind": "training", **meta, "config": full_config["run"]}
                 )
                 run.commit_checkpoint(stem)
+            if stop.requested and not last:
+                log.warning(
+                    "stopped at update %d (step %d); continue with --resume",
+                    update + 1,
+                    global_step,
+                )
+                break
     finally:
+        stop.restore()
         metrics_log.close()
         envs.close()
-    return TrainResult(run_dir=run, policy=policy, metrics=rows)
+    stopped_by = stop.signal.name if stop.requested else None
+    return TrainResult(run_dir=run, policy=policy, metrics=rows, stopped_by=stopped_by)
 
 
 def minibatch_gradients(

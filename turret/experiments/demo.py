@@ -63,16 +63,23 @@ def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
 def run_demo(
     cfg: DemoConfig, callback: Callable[[str, dict[str, Any]], None] | None = None
 ) -> tuple[dict[str, dict[str, float]], Path]:
-    """Trains both runs, plots them; returns ``({label: summary}, png path)``."""
+    """Trains both runs, plots them; returns ``({label: summary}, png path)``.
+
+    Raises:
+        TrainingStopped: Ctrl-C / SIGTERM stopped a run (checkpointed; rerun to continue).
+    """
     from turret.algos.ppo import train
+    from turret.algos.stop import TrainingStopped
 
     runs = demo_runs(cfg)
     for label, (run_cfg, model_cfg) in runs.items():
-        train(
+        result = train(
             run_cfg,
             model_cfg,
             None if callback is None else lambda row, lb=label: callback(lb, row),
         )
+        if result.stopped_by:
+            raise TrainingStopped(result.stopped_by)
     groups = {label: [run_cfg.run_dir] for label, (run_cfg, _) in runs.items()}
     names = " + ".join(cfg.source)
     png = plot_learning_curves(

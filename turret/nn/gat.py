@@ -6,9 +6,10 @@ over a padded neighbour table: a robot graph has at most a few dozen nodes and e
 a handful of neighbours (at most 5 in every shipped robot), so the scores and their softmax
 live in a small ``[B, H, N, D]`` tensor (``D`` = largest neighbourhood) and only the final
 weighted sum uses a dense ``[B, H, N, N]`` matmul. On a CPU this beats both scatter-based
-message passing and fully dense masked attention (see ``docs/structured_policy.md``). It follows torch_geometric's ``GATConv`` conventions
-(argument names, parameter names ``lin``/``att_src``/``att_dst``/``bias``, glorot init) and
-matches it numerically (``tests/test_nn_gat.py``). Subscript ``_i``/``v`` is the target
+message passing and fully dense masked attention (see ``docs/structured_policy.md``). It
+follows torch_geometric's ``GATConv`` conventions (argument names, parameter names
+``lin``/``att_src``/``att_dst``/``bias``, glorot init) and matches it numerically
+(``tests/test_nn_gat.py``). Subscript ``_i``/``v`` is the target
 node, ``_j``/``u`` the source (neighbour) node.
 
 ``MeanAggregation`` is the "TURRET w/o attention" ablation (SPEC §4): the same layer with
