@@ -73,8 +73,8 @@ class RewardScaler:
     statistics are the same parallel-Welford update as ``RunningNorm`` on scalars, kept in
     float64 numpy: it runs once per env step on ``[E]`` arrays, where each of a torch
     version's ~30 tiny ops costs more than the arithmetic (152 us per call, ~4% of a
-    Hopper MLP update, against ~15 us here). State is saved as tensors in training
-    checkpoints for exact resume.
+    Hopper MLP update, against ~30 us here; both timed with the other core busy). State
+    is saved as tensors in training checkpoints for exact resume.
     """
 
     def __init__(self, num_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
