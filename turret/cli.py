@@ -93,9 +93,14 @@ def _train(run: RunConfig, model_cfg: Any) -> None:
         progress.close()
     last = result.metrics[-1] if result.metrics else None
     if last is not None:
+        # An update can end no episode (HalfCheetah's never terminate): report the last
+        # update that did.
+        returns = [r["charts/episodic_return"] for r in result.metrics]
+        finished = [r for r in returns if not math.isnan(r)]
+        recent = f"{finished[-1]:.1f}" if finished else "- (no episode finished yet)"
         print(
             f"{'stopped' if result.stopped_by else 'done'}: {last['global_step']} steps, "
-            f"last episodic return {last['charts/episodic_return']:.1f}"
+            f"last episodic return {recent}"
         )
     print(f"run directory: {result.run_dir.path}")
     if result.stopped_by:
