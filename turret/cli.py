@@ -23,7 +23,7 @@ from typing import Annotated, Any, Literal, Union
 
 import tyro
 
-from turret.algos.stop import TrainingStopped
+from turret.algos.stop import TrainingStopped, exit_status
 from turret.errors import ConfigError, TurretError
 from turret.experiments.config import PPOConfig, RunConfig
 from turret.experiments.demo import DemoConfig
@@ -106,7 +106,7 @@ def _train(run: RunConfig, model_cfg: Any) -> None:
     if result.stopped_by:
         print(f"stopped by {result.stopped_by} with a checkpoint; continue with --resume")
         # Non-zero so that a script running several trainings in a row stops too.
-        sys.exit(TrainingStopped(result.stopped_by).exit_code)
+        sys.exit(exit_status(result.stopped_by))
 
 
 def train_command(cfg: TrainCommand) -> None:

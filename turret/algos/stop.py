@@ -19,6 +19,11 @@ log = logging.getLogger(__name__)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def exit_status(signal_name: str) -> int:
+    """The shell's convention for a process ended by a signal: 128 + its number."""
+    return 128 + signal.Signals[signal_name].value
+
+
 class TrainingStopped(Exception):  # noqa: N818 (a stop, like StopIteration, not an error)
     """A multi-run job (``turret demo``) ends early because one of its runs was stopped.
 
@@ -32,8 +37,8 @@ class TrainingStopped(Exception):  # noqa: N818 (a stop, like StopIteration, not
 
     @property
     def exit_code(self) -> int:
-        """The shell's convention for a process ended by a signal: 128 + its number."""
-        return 128 + signal.Signals[self.signal_name].value
+        """``exit_status`` of the signal."""
+        return exit_status(self.signal_name)
 
 
 class StopRequests:
