@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -162,15 +163,28 @@ def test_ppo_loss_grads_match_autograd(norm_adv, clip_vloss):
     )
     ref = ppo_loss(new_lp * 0.1, old_lp * 0.1, adv, values, ret, entropy, **kw)
     ref.loss.backward()
-    out, d_lp, d_v, d_h = ppo_loss_grads(
-        new_lp * 0.1, old_lp * 0.1, adv, values, ret, entropy, **kw
-    )
+    arrays = [x.detach().numpy() for x in (new_lp * 0.1, old_lp * 0.1, adv, values, ret, entropy)]
+    out, d_lp, d_v, d_h = ppo_loss_grads(*arrays, **{**kw, "old_values": old_v.numpy()})
     assert 0.05 < ref.clipfrac.item() < 0.95
     for a, b in zip(out, ref, strict=True):
-        torch.testing.assert_close(a, b.detach())
-    torch.testing.assert_close(d_lp * 0.1, new_lp.grad)
-    torch.testing.assert_close(d_v, values.grad)
-    torch.testing.assert_close(d_h, entropy.grad)
+        assert a.dtype == np.float64
+        torch.testing.assert_close(torch.tensor(a), b.detach().double())
+    torch.testing.assert_close(torch.from_numpy(d_lp * 0.1), new_lp.grad)
+    torch.testing.assert_close(torch.from_numpy(d_v), values.grad)
+    torch.testing.assert_close(torch.from_numpy(d_h), entropy.grad)
+
+
+def test_ppo_loss_grads_keeps_float32_and_handles_one_sample():
+    one = np.ones(1, dtype=np.float32)
+    out, d_lp, d_v, d_h = ppo_loss_grads(
+        one * 0.5, one * 0.5, one * 3.0, one * 2.0, one, one, clip_coef=0.2, vf_coef=0.5,
+        ent_coef=0.01,
+    )  # fmt: skip
+    # One sample: the normalised advantage is 0 (mean removed, no division by a zero std).
+    assert out.policy_loss == 0.0 and d_lp.tolist() == [0.0]
+    assert out.value_loss == pytest.approx(0.5) and d_v.tolist() == [0.5]
+    assert d_h.tolist() == pytest.approx([-0.01])
+    assert all(np.asarray(x).dtype == np.float32 for x in (*out, d_lp, d_v, d_h))
 
 
 def test_explained_variance():

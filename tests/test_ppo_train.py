@@ -122,6 +122,46 @@ def test_vec_env_truncation_returns_final_obs_and_resets():
     np.testing.assert_allclose(s.episode_returns, [5.0, 5.0])
 
 
+def test_adaptive_env_threads_settle_on_the_faster_mode_and_back_off(monkeypatch):
+    from turret.algos import vec_env
+
+    fn = functools.partial(gym.make, "InvertedPendulum-v5")
+    envs = VecEnv([fn] * 4, seed=0, threads=0)
+    if envs._max_threads == 1:
+        pytest.skip("one CPU: no threaded mode to choose")
+    envs.reset()
+    clock = {"now": 0.0, "cost": {1: 1.0, "many": 3.0}}  # seconds per batched step, by mode
+    modes = []
+    step_slice, pool_map = envs._step_slice, envs._pool.map
+
+    def one_thread(indices):
+        if len(indices) == envs.num_envs:  # the whole batch in this thread: mode 1
+            clock["now"] += clock["cost"][1]
+            modes.append(1)
+        step_slice(indices)
+
+    def many_threads(f, slices):
+        clock["now"] += clock["cost"]["many"]
+        modes.append("many")
+        return pool_map(step_slice, slices)
+
+    monkeypatch.setattr(envs, "_step_slice", one_thread)
+    monkeypatch.setattr(envs._pool, "map", many_threads)
+    monkeypatch.setattr(vec_env.time, "perf_counter", lambda: clock["now"])
+    for _ in range(3000):
+        envs.step(np.zeros((4, 1)))
+    # Tries of the slow mode at steps 2, 66, 194, 450, 962, 1986: the gap doubles to 1024.
+    assert envs.threads == 1 and modes.count("many") == 6
+    clock["cost"] = {1: 3.0, "many": 1.0}  # the load changed: threads now pay
+    modes.clear()
+    for _ in range(1100):
+        envs.step(np.zeros((4, 1)))
+    assert envs.threads == envs._max_threads
+    # The next try (step 3010) switches; after it, mode 1 gets back-off tries only.
+    assert modes[:9] == [1] * 9 and modes[9] == "many" and modes.count(1) < 20
+    envs.close()
+
+
 class NaNAfter(gym.Env):
     """Emits a NaN observation at its 150th step."""
 
@@ -257,6 +297,38 @@ def test_mlp_hand_derived_gradients_match_autograd(activation, norm_adv, clip_vl
         )
     for (name, q), g in zip(policy.named_parameters(), expected, strict=True):
         torch.testing.assert_close(q.grad, g, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_mlp_hand_derived_gradients_follow_parameters_that_move():
+    # ppo_gradients caches numpy views of the parameters and gradients; FlatAdam re-homes
+    # both into flat buffers and zero_grad(set_to_none=True) drops the gradients.
+    torch.manual_seed(0)
+    policy, ppo = MLPPolicy((4,), 2), PPOConfig()
+    obs, actions = torch.randn(16, 4), torch.randn(16, 2)
+    old_logp, adv, ret, old_v = (
+        torch.randn(16) - 2,
+        torch.randn(16),
+        torch.randn(16),
+        torch.randn(16),
+    )
+    batch = (obs, actions, old_logp, adv, ret, old_v)
+    minibatch_gradients(policy, ppo, *batch)  # views of the original tensors
+    adam = FlatAdam(policy, lr=0.1, eps=1e-5, max_grad_norm=1e9)
+    adam.zero_grad()
+    minibatch_gradients(policy, ppo, *batch)
+    assert adam.grad.abs().sum() > 0  # the gradient went into the optimiser's flat buffer
+    adam.step()  # moves the parameters: the next gradients must use the new values
+
+    class Autograd(torch.nn.Module):
+        evaluate_actions = staticmethod(lambda o, a: MLPPolicy.evaluate_actions(policy, o, a))
+
+    policy.zero_grad(set_to_none=True)
+    minibatch_gradients(Autograd(), ppo, *batch)
+    expected = [q.grad.clone() for q in policy.parameters()]
+    policy.zero_grad(set_to_none=True)
+    minibatch_gradients(policy, ppo, *batch)
+    for q, g in zip(policy.parameters(), expected, strict=True):
+        torch.testing.assert_close(q.grad, g, rtol=1e-4, atol=1e-6)
 
 
 def test_learns_inverted_pendulum(tmp_path):

@@ -5,7 +5,7 @@ mostly per-tensor overhead: ``clip_grad_norm_`` and ``torch.optim.Adam`` each lo
 every parameter tensor and go through several Python layers. ``FlatAdam`` makes the
 trainable parameters of a module views into one contiguous tensor, and their ``.grad``
 views into one contiguous gradient (backward accumulates into an existing ``.grad`` in
-place), so zeroing, clipping and the update are a few operations on one tensor. The
+place), so zeroing, clipping and the update are a few operations on one array. The
 arithmetic is that of ``clip_grad_norm_`` followed by ``torch.optim.Adam``
 (``foreach=False``), which ``tests/test_ppo_train.py`` checks.
 """
@@ -15,8 +15,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 
 class FlatAdam:
@@ -54,6 +55,8 @@ class FlatAdam:
         self.steps = 0
         self.exp_avg = torch.zeros_like(self.flat)
         self.exp_avg_sq = torch.zeros_like(self.flat)
+        buffers = (self.flat, self.grad, self.exp_avg, self.exp_avg_sq, torch.zeros_like(self.flat))
+        self._arrays = [t.numpy() for t in buffers]  # views: the tensors stay the state
 
     def set_lr(self, lr: float) -> None:
         self.lr = lr
@@ -62,8 +65,14 @@ class FlatAdam:
         self.grad.zero_()
 
     @torch.no_grad()
-    def step(self) -> Tensor:
+    def step(self) -> float:
         """Clips the accumulated gradient and takes an Adam step.
+
+        Computed in numpy on views of the flat buffers, in place: a dozen elementwise
+        passes, each about a microsecond for the MLP's ~9k parameters against ~3 us for a
+        torch op (the step runs 320 times per PPO update): 28 against 50 us per step. At
+        the TURRET network's ~233k parameters numpy is ~20% slower than torch (0.79 against
+        0.66 ms for 200k), which is 0.3% of that network's update time.
 
         Returns:
             The gradient norm before clipping. If it is not finite no step is taken (the
@@ -71,18 +80,27 @@ class FlatAdam:
         """
         if self.params[0].grad is None or self.params[0].grad.data_ptr() != self.grad.data_ptr():
             raise RuntimeError("a parameter's .grad was replaced; FlatAdam needs in-place grads")
-        grad = self.grad
-        norm = torch.linalg.vector_norm(grad)
-        if not torch.isfinite(norm):
+        flat, grad, exp_avg, exp_avg_sq, tmp = self._arrays
+        norm = math.sqrt(float(np.dot(grad, grad)))
+        if not math.isfinite(norm):
             return norm
-        grad.mul_((self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
+        grad *= np.float32(min(1.0, self.max_grad_norm / (norm + 1e-6)))
         beta1, beta2 = self.betas
         self.steps += 1
-        self.exp_avg.lerp_(grad, 1 - beta1)
-        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        np.subtract(grad, exp_avg, out=tmp)  # exp_avg.lerp_(grad, 1 - beta1)
+        tmp *= 1 - beta1
+        exp_avg += tmp
+        exp_avg_sq *= beta2  # exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        np.multiply(grad, grad, out=tmp)
+        tmp *= 1 - beta2
+        exp_avg_sq += tmp
         step_size = self.lr / (1 - beta1**self.steps)
-        denom = (self.exp_avg_sq.sqrt() / math.sqrt(1 - beta2**self.steps)).add_(self.eps)
-        self.flat.addcdiv_(self.exp_avg, denom, value=-step_size)
+        np.sqrt(exp_avg_sq, out=tmp)  # denominator: sqrt(v / bias_correction2) + eps
+        tmp /= math.sqrt(1 - beta2**self.steps)
+        tmp += self.eps
+        np.divide(exp_avg, tmp, out=tmp)
+        tmp *= step_size
+        flat -= tmp
         return norm
 
     def state_dict(self) -> dict[str, Any]:

@@ -7,8 +7,8 @@ initialisation (gain sqrt(2) for hidden layers, 0.01 for the actor output, 1 for
 critic output) and zero biases. It reads flat observations, normalised per dimension by
 the ``RunningNorm`` it owns.
 
-``ppo_gradients`` computes a PPO minibatch's gradients with the chain rule written out
-instead of autograd: the same numbers (tested), in about half the time on this CPU.
+``ppo_gradients`` computes a PPO minibatch's gradients with the chain rule written out,
+in numpy, instead of autograd: the same numbers (tested), in a fraction of the time.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import dataclasses
 import math
 from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.distributions import Normal
-from torch.nn import functional as F
 
 from turret.algos.normalize import RunningNorm
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
@@ -80,8 +80,8 @@ class MLPPolicy(nn.Module):
         self.actor_mean = mlp(in_features, cfg.hidden_sizes, action_dim, cfg.activation, 0.01)
         self.critic = mlp(in_features, cfg.hidden_sizes, 1, cfg.activation, 1.0)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.init_log_std)))
-        # (actor, critic) lists of (weight, bias), built on the first ppo_gradients call.
-        self._hand_layers: tuple | None = None
+        # (data pointers, numpy views) for ppo_gradients; see _numpy_views.
+        self._views: tuple | None = None
 
     def _features(self, obs: Tensor) -> Tensor:
         return self.obs_normalizer(obs).flatten(1)
@@ -123,46 +123,82 @@ class MLPPolicy(nn.Module):
         """One minibatch of PPO: the loss pieces, with the loss's gradients added to ``.grad``.
 
         The same numbers as ``ppo_loss(*evaluate_actions(...)).loss.backward()``, with the
-        chain rule written out: two small MLPs and a diagonal Gaussian are cheap to
-        differentiate by hand, and autograd's bookkeeping is most of the cost of a PPO
-        minibatch step on a CPU (see docs/ppo.md). ``tests/test_ppo_train.py`` checks it
-        against autograd.
+        chain rule written out and computed in numpy on views of the parameters and their
+        gradients (no copies). Two small MLPs and a diagonal Gaussian are cheap to
+        differentiate by hand, and on 64-sample minibatches the time of a PPO step on a
+        CPU is mostly per-operation overhead: autograd's bookkeeping, then torch's own
+        dispatch (~3 us per op against ~1 us for numpy). See docs/ppo.md.
+        ``tests/test_ppo_train.py`` checks it against autograd. Matrix products round
+        differently from torch's, so the log-probabilities agree with ``evaluate_actions``
+        to float32 rounding (~1e-7), not bit for bit.
 
         Args:
             obs, actions, old_logprob, advantages, returns, old_values: The minibatch.
             ppo: A ``PPOConfig`` (clip_coef, vf_coef, ent_coef, norm_adv, clip_vloss).
+
+        Returns:
+            The loss pieces as 0-dim tensors.
         """
-        if self._hand_layers is None:
-            self._hand_layers = (_linear_layers(self.actor_mean), _linear_layers(self.critic))
-        actor, critic = self._hand_layers
-        act, slope = _ACTIVATION_FNS[self.cfg.activation], _SLOPES[self.cfg.activation]
-        x = self._features(obs)
+        actor, critic, log_std, log_std_grad, norm = self._numpy_views()
+        act, slope = _NP_ACTIVATIONS[self.cfg.activation], _NP_SLOPES[self.cfg.activation]
+        norm_mean, norm_var = norm
+        x = obs.numpy().reshape(obs.shape[0], -1)
+        std = np.sqrt(norm_var + self.obs_normalizer.eps).astype(np.float32)
+        clip = self.obs_normalizer.clip
+        x = np.minimum(np.maximum((x - norm_mean.astype(np.float32)) / std, -clip), clip)
         actor_hidden, mean = _mlp_forward(actor, act, x)
         critic_hidden, value = _mlp_forward(critic, act, x)
-        log_std = self.log_std
-        inv_std = torch.exp(-log_std)
-        z = (actions - mean) * inv_std
-        log_prob = -0.5 * z.pow(2).sum(-1) - (log_std.sum() + 0.5 * _LOG_2PI * log_std.numel())
-        entropy = (0.5 + 0.5 * _LOG_2PI + log_std).sum().expand(obs.shape[0])
+        inv_std = np.exp(-log_std)
+        z = (actions.numpy() - mean) * inv_std
+        log_norm = log_std.sum() + np.float32(0.5 * _LOG_2PI * log_std.size)
+        log_prob = -0.5 * (z * z).sum(-1) - log_norm
+        entropy = np.full(x.shape[0], (0.5 + 0.5 * _LOG_2PI + log_std).sum(), np.float32)
         out, d_logp, d_value, d_entropy = ppo_loss_grads(
-            log_prob, old_logprob, advantages, value.squeeze(-1), returns, entropy,
-            clip_coef=ppo.clip_coef, vf_coef=ppo.vf_coef, ent_coef=ppo.ent_coef,
-            norm_adv=ppo.norm_adv, old_values=old_values, clip_vloss=ppo.clip_vloss,
+            log_prob, old_logprob.numpy(), advantages.numpy(), value[:, 0], returns.numpy(),
+            entropy, clip_coef=ppo.clip_coef, vf_coef=ppo.vf_coef, ent_coef=ppo.ent_coef,
+            norm_adv=ppo.norm_adv, old_values=old_values.numpy(), clip_vloss=ppo.clip_vloss,
         )  # fmt: skip
         # log N(a; mu, sigma): d/dmu = z / sigma, d/dlog_sigma = z^2 - 1; dH/dlog_sigma = 1.
         d_logp = d_logp[:, None]
-        _grad(log_std).add_((d_logp * (z * z - 1)).sum(0) + d_entropy.sum())
+        log_std_grad += (d_logp * (z * z - 1)).sum(0) + d_entropy.sum()
         _mlp_backward(actor, slope, x, actor_hidden, d_logp * z * inv_std)
         _mlp_backward(critic, slope, x, critic_hidden, d_value[:, None])
-        return out
+        return PPOLoss(*torch.from_numpy(np.array(out, dtype=np.float32)).unbind())
+
+    def _numpy_views(self) -> tuple:
+        """Numpy views of the layers (weight, bias, weight.grad, bias.grad), of log_std and
+        its grad, and of the normaliser's mean and var; rebuilt whenever a tensor moved or
+        a ``.grad`` was replaced (``FlatAdam`` re-homes both, ``zero_grad`` may drop them)."""
+        if self._views is None:
+            layers = _linear_layers(self.actor_mean) + _linear_layers(self.critic)
+            params = [q for layer in layers for q in layer] + [self.log_std]
+            buffers = [self.obs_normalizer.mean, self.obs_normalizer.var]
+            self._views = (params, buffers, len(_linear_layers(self.actor_mean)), None, None)
+        params, buffers, split, key, views = self._views
+        for q in params:
+            if q.grad is None:
+                q.grad = torch.zeros_like(q)
+        tensors = [*params, *(q.grad for q in params), *buffers]
+        new_key = [t.data_ptr() for t in tensors]
+        if new_key != key:
+            n = len(params)
+            arrays = [t.detach().numpy() for t in tensors]
+            layers = [(*arrays[i : i + 2], *arrays[n + i : n + i + 2]) for i in range(0, n - 1, 2)]
+            views = (layers[:split], layers[split:], arrays[n - 1], arrays[2 * n - 1], arrays[-2:])
+            self._views = (params, buffers, split, new_key, views)
+        return views
 
 
-_ACTIVATION_FNS = {"tanh": torch.tanh, "relu": torch.relu, "elu": F.elu}
+def _np_elu(h: np.ndarray) -> np.ndarray:
+    return np.where(h > 0, h, np.expm1(np.minimum(h, 0)))
+
+
+_NP_ACTIVATIONS = {"tanh": np.tanh, "relu": lambda h: np.maximum(h, 0), "elu": _np_elu}
 #: Derivative of each activation, written in terms of its output h.
-_SLOPES = {
+_NP_SLOPES = {
     "tanh": lambda h: 1 - h * h,
-    "relu": lambda h: (h > 0).to(h.dtype),
-    "elu": lambda h: torch.where(h > 0, 1.0, h + 1),  # elu(z) = exp(z) - 1 for z <= 0
+    "relu": lambda h: (h > 0).astype(h.dtype),
+    "elu": lambda h: np.where(h > 0, 1, h + 1),  # elu(z) = exp(z) - 1 for z <= 0
 }
 
 
@@ -170,31 +206,23 @@ def _linear_layers(net: nn.Sequential) -> list[tuple[Tensor, Tensor]]:
     return [(m.weight, m.bias) for m in net if isinstance(m, nn.Linear)]
 
 
-def _grad(param: Tensor) -> Tensor:
-    if param.grad is None:
-        param.grad = torch.zeros_like(param)
-    return param.grad
-
-
-def _mlp_forward(
-    layers: list[tuple[Tensor, Tensor]], act, x: Tensor
-) -> tuple[list[Tensor], Tensor]:
-    """The MLP's output and its hidden activations (the same arithmetic as nn.Linear)."""
+def _mlp_forward(layers: list[tuple], act, x: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """The MLP's output ``[B, out]`` and its hidden activations, for ``x [B, in]``."""
     hidden = []
-    for weight, bias in layers[:-1]:
-        x = act(torch.addmm(bias, x, weight.t()))
+    for weight, bias, _, _ in layers[:-1]:
+        x = act(x @ weight.T + bias)
         hidden.append(x)
-    weight, bias = layers[-1]
-    return hidden, torch.addmm(bias, x, weight.t())
+    weight, bias, _, _ = layers[-1]
+    return hidden, x @ weight.T + bias
 
 
-def _mlp_backward(layers, slope, x: Tensor, hidden: list[Tensor], grad: Tensor) -> None:
-    """Adds the gradients of ``sum(grad * mlp(x))`` to the layers' ``.grad``."""
+def _mlp_backward(layers, slope, x: np.ndarray, hidden: list[np.ndarray], grad: np.ndarray) -> None:
+    """Adds the gradients of ``sum(grad * mlp(x))`` to the layers' gradient views."""
     inputs = [x, *hidden]
     for i in range(len(layers) - 1, -1, -1):
-        weight, bias = layers[i]
-        _grad(weight).addmm_(grad.t(), inputs[i])
-        _grad(bias).add_(grad.sum(0))
+        weight, _, weight_grad, bias_grad = layers[i]
+        weight_grad += grad.T @ inputs[i]
+        bias_grad += grad.sum(0)
         if i:
             grad = (grad @ weight) * slope(inputs[i])
 

@@ -73,8 +73,9 @@ class RewardScaler:
     statistics are the same parallel-Welford update as ``RunningNorm`` on scalars, kept in
     float64 numpy: it runs once per env step on ``[E]`` arrays, where each of a torch
     version's ~30 tiny ops costs more than the arithmetic (152 us per call, ~4% of a
-    Hopper MLP update, against ~30 us here; both timed with the other core busy). State
-    is saved as tensors in training checkpoints for exact resume.
+    Hopper MLP update, against ~15 us here, 24 us with numpy's ``mean``/``var``/``clip``
+    wrappers; all timed with the other core busy). State is saved as tensors in training
+    checkpoints for exact resume.
     """
 
     def __init__(self, num_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
@@ -98,7 +99,10 @@ class RewardScaler:
                 "stability and the reward terms."
             )
         n = self.returns.shape[0]
-        batch_mean, batch_var = self.returns.mean(), self.returns.var()
+        # What .mean() and .var() compute, without their Python-level wrappers (~20 us).
+        batch_mean = self.returns.sum() / n
+        centred = self.returns - batch_mean
+        batch_var = (centred * centred).sum() / n
         delta = batch_mean - self.mean
         total = self.count + n
         m2 = self.var * self.count + batch_var * n + delta * delta * self.count * n / total
@@ -107,7 +111,7 @@ class RewardScaler:
         self.count = total
         scaled = rewards / np.sqrt(self.var + self.eps)
         self.returns[np.asarray(dones, dtype=bool)] = 0.0
-        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
+        return np.minimum(np.maximum(scaled, -self.clip), self.clip).astype(np.float32)
 
     def state_dict(self) -> dict[str, Tensor]:
         f64 = torch.float64

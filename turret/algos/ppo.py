@@ -8,7 +8,8 @@ choices (SPEC §5):
 - The observation normaliser inside the policy is frozen during a rollout and updated with
   the rollout's observations right after it; log-probabilities and values of the rollout
   are then computed in one batched pass with the updated statistics, so the PPO ratio is
-  exactly 1 at the first minibatch, and GAE, SGD and the next rollout share one normaliser.
+  1 at the first minibatch (to float32 rounding where a policy differentiates itself in
+  numpy), and GAE, SGD and the next rollout share one normaliser.
 - Rewards are scaled by the running std of the discounted return (``RewardScaler``).
 - Truncated episodes are bootstrapped from the real final observation, terminated ones
   are not (``compute_gae``).
@@ -22,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -202,7 +204,7 @@ def train(
             policy.train()
             batch = (b_obs, b_actions, b_logprobs, advantages.reshape(-1), b_returns, b_values)
             batch += () if b_aux is None else (b_aux,)
-            stats = []
+            stats, grad_norms = [], []
             for epoch in range(p.update_epochs):
                 perm = torch.randperm(T * E)
                 shuffled = [x[perm] for x in batch]
@@ -212,21 +214,23 @@ def train(
                     optimizer.zero_grad()
                     out = minibatch_gradients(policy, p, *mb)
                     grad_norm = optimizer.step()
-                    if not torch.isfinite(grad_norm):
+                    if not math.isfinite(grad_norm):
                         raise TurretError(
                             f"non-finite loss or gradient at update {update + 1}, epoch {epoch + 1} "
                             f"(policy_loss={out.policy_loss.item()}, value_loss="
-                            f"{out.value_loss.item()}, grad_norm={grad_norm.item()}); try a lower "
+                            f"{out.value_loss.item()}, grad_norm={grad_norm}); try a lower "
                             f"--ppo.learning-rate. The last good checkpoint is kept: "
                             f"{run.latest_checkpoint()}"
                         )
-                    stats.append(torch.stack([*out[1:], grad_norm]))
+                    stats.append(torch.stack(out[1:]))
+                    grad_norms.append(grad_norm)
                     epoch_kl.append(out.approx_kl)
                 if p.target_kl is not None and torch.stack(epoch_kl).mean() > p.target_kl:
                     break
 
             # ---- log
-            pl, vl, ent, kl, clipfrac, gn = torch.stack(stats).mean(0).tolist()
+            pl, vl, ent, kl, clipfrac = torch.stack(stats).mean(0).tolist()
+            gn = float(np.mean(grad_norms))
             now = time.perf_counter()
             row = {
                 "global_step": global_step,

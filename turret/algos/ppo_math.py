@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -165,66 +166,73 @@ def ppo_loss(
 
 
 def ppo_loss_grads(
-    new_logprob: Tensor,
-    old_logprob: Tensor,
-    advantages: Tensor,
-    new_values: Tensor,
-    returns: Tensor,
-    entropy: Tensor,
+    new_logprob: np.ndarray,
+    old_logprob: np.ndarray,
+    advantages: np.ndarray,
+    new_values: np.ndarray,
+    returns: np.ndarray,
+    entropy: np.ndarray,
     *,
     clip_coef: float,
     vf_coef: float,
     ent_coef: float,
     norm_adv: bool = True,
-    old_values: Tensor | None = None,
+    old_values: np.ndarray | None = None,
     clip_vloss: bool = False,
-) -> tuple[PPOLoss, Tensor, Tensor, Tensor]:
+) -> tuple[PPOLoss, np.ndarray, np.ndarray, np.ndarray]:
     """``ppo_loss`` and its gradients in ``new_logprob``, ``new_values`` and ``entropy``.
 
     For a policy that backpropagates by hand (the MLP baseline does, to skip autograd's
-    per-operation overhead). The values equal ``ppo_loss``'s and the gradients are the ones
-    autograd computes for it (``tests/test_ppo_math.py`` checks both)::
+    and torch's per-operation overhead on 64-sample minibatches); so it takes and returns
+    numpy arrays of one float dtype. The values equal ``ppo_loss``'s and the gradients are
+    the ones autograd computes for it (``tests/test_ppo_math.py`` checks both)::
 
         dL/dlogp_i = -A_i * ratio_i / B    where the unclipped surrogate is the max, else 0
         dL/dV_i    = vf_coef * (V_i - R_i) / B      (clipped form: through the larger term)
         dL/dH_i    = -ent_coef / B
 
-    Args: as ``ppo_loss``.
+    Args: as ``ppo_loss``, as ``[B]`` arrays.
 
     Returns:
-        ``(loss pieces, dL/dlogp [B], dL/dV [B], dL/dH [B])``, all without autograd history.
+        ``(loss pieces as numpy scalars, dL/dlogp [B], dL/dV [B], dL/dH [B])``.
     """
-    with torch.no_grad():
-        n = new_logprob.shape[0]
-        logratio = new_logprob - old_logprob
-        ratio = logratio.exp()
-        adv = normalize_advantages(advantages) if norm_adv else advantages
-        surrogate = -adv * ratio
-        clipped_surrogate = -adv * ratio.clamp(1 - clip_coef, 1 + clip_coef)
-        policy_loss = torch.max(surrogate, clipped_surrogate).mean()
-        d_logprob = torch.where(surrogate >= clipped_surrogate, surrogate, 0.0) / n
-        error = new_values - returns
-        if clip_vloss:
-            if old_values is None:
-                raise ValueError("clip_vloss=True needs old_values")
-            delta = new_values - old_values
-            clipped_error = old_values + delta.clamp(-clip_coef, clip_coef) - returns
-            use_plain = error.pow(2) >= clipped_error.pow(2)
-            value_loss = 0.5 * torch.where(use_plain, error, clipped_error).pow(2).mean()
-            error = torch.where(use_plain, error, clipped_error * (delta.abs() <= clip_coef))
-        else:
-            value_loss = 0.5 * error.pow(2).mean()
-        d_value = vf_coef * error / n
-        entropy_mean = entropy.mean()
-        d_entropy = torch.full_like(entropy, -ent_coef / n)
-        out = PPOLoss(
-            loss=policy_loss - ent_coef * entropy_mean + vf_coef * value_loss,
-            policy_loss=policy_loss,
-            value_loss=value_loss,
-            entropy=entropy_mean,
-            approx_kl=((ratio - 1) - logratio).mean(),
-            clipfrac=((ratio - 1.0).abs() > clip_coef).float().mean(),
-        )
+    # x.sum() / n is what x.mean() computes, without numpy's Python-level wrapper (~4 us,
+    # most of the cost on 64 samples); likewise min/max for clip and the written-out std.
+    n = new_logprob.shape[0]
+    logratio = new_logprob - old_logprob
+    ratio = np.exp(logratio)
+    adv = advantages
+    if norm_adv:  # as normalize_advantages: sample std, and no division for one sample
+        adv = adv - adv.sum() / n
+        if n > 1:
+            adv = adv / (np.sqrt((adv * adv).sum() / (n - 1)) + adv.dtype.type(1e-8))
+    surrogate = -adv * ratio
+    clipped_surrogate = -adv * np.minimum(np.maximum(ratio, 1 - clip_coef), 1 + clip_coef)
+    policy_loss = np.maximum(surrogate, clipped_surrogate).sum() / n
+    d_logprob = np.where(surrogate >= clipped_surrogate, surrogate, 0) / n
+    error = new_values - returns
+    if clip_vloss:
+        if old_values is None:
+            raise ValueError("clip_vloss=True needs old_values")
+        delta = new_values - old_values
+        clipped_error = old_values + np.minimum(np.maximum(delta, -clip_coef), clip_coef) - returns
+        use_plain = error * error >= clipped_error * clipped_error
+        chosen = np.where(use_plain, error, clipped_error)
+        value_loss = 0.5 * (chosen * chosen).sum() / n
+        error = np.where(use_plain, error, clipped_error * (np.abs(delta) <= clip_coef))
+    else:
+        value_loss = 0.5 * (error * error).sum() / n
+    d_value = vf_coef * error / n
+    entropy_mean = entropy.sum() / n
+    d_entropy = np.full_like(entropy, -ent_coef / n)
+    out = PPOLoss(
+        loss=policy_loss - ent_coef * entropy_mean + vf_coef * value_loss,
+        policy_loss=policy_loss,
+        value_loss=value_loss,
+        entropy=entropy_mean,
+        approx_kl=((ratio - 1) - logratio).sum() / n,
+        clipfrac=(np.abs(ratio - 1) > clip_coef).sum(dtype=ratio.dtype) / n,
+    )
     return out, d_logprob, d_value, d_entropy
 
 

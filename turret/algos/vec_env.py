@@ -176,10 +176,12 @@ class VecEnv:
         threads: Number of threads stepping disjoint slices of the envs (1 = none). ``0``
             chooses as it goes between one thread and ``min(cpu_count, num_envs, 4)``: it
             keeps a running mean of the step time of each and uses the faster, trying the
-            other every ``EXPLORE_EVERY`` steps. Threads never change results, only speed.
+            other every ``EXPLORE_EVERY`` to ``EXPLORE_MAX`` steps (see ``_adaptive_step``).
+            Threads never change results, only speed.
     """
 
     EXPLORE_EVERY = 32
+    EXPLORE_MAX = 1024
 
     def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], seed: int, threads: int = 1):
         if not env_fns:
@@ -215,6 +217,8 @@ class VecEnv:
         self._adaptive = threads == 0 and most > 1
         self._step_time: dict[int, float | None] = {1: None, most: None}
         self._steps = 0
+        self._explore_gap = self.EXPLORE_EVERY
+        self._next_explore = self.EXPLORE_EVERY
         self._actions = np.zeros((e, self.action_dim), dtype=np.float64)
 
     def reset(self) -> np.ndarray:
@@ -275,12 +279,14 @@ class VecEnv:
 
     def _adaptive_step(self) -> None:
         """Steps with the mode (1 or many threads) of lower recent step time, trying the
-        other one every ``EXPLORE_EVERY`` steps; the load of a shared machine changes."""
+        other one now and then: the load of a shared machine changes. The wait between
+        tries starts at ``EXPLORE_EVERY`` steps and doubles, up to ``EXPLORE_MAX``, while
+        the tries confirm the choice (each try in the slower mode costs time)."""
         ema = self._step_time
-        many = self._max_threads
         self._steps += 1
-        best = min(ema, key=lambda k: ema[k] if ema[k] is not None else -1.0)
-        mode = (many if best == 1 else 1) if self._steps % self.EXPLORE_EVERY == 0 else best
+        best = self.threads
+        explore = self._steps >= self._next_explore or ema[self._other(best)] is None
+        mode = self._other(best) if explore else best
         start = time.perf_counter()
         if mode == 1:
             self._step_slice(range(self.num_envs))
@@ -288,7 +294,17 @@ class VecEnv:
             list(self._pool.map(self._step_slice, self._slices))
         elapsed = time.perf_counter() - start
         ema[mode] = elapsed if ema[mode] is None else 0.8 * ema[mode] + 0.2 * elapsed
-        self.threads = min(ema, key=lambda k: ema[k] if ema[k] is not None else -1.0)
+        known = {k: v for k, v in ema.items() if v is not None}
+        self.threads = min(known, key=known.__getitem__)
+        if self.threads != best:
+            self._explore_gap = self.EXPLORE_EVERY
+        elif explore:
+            self._explore_gap = min(2 * self._explore_gap, self.EXPLORE_MAX)
+        if explore or self.threads != best:
+            self._next_explore = self._steps + self._explore_gap
+
+    def _other(self, mode: int) -> int:
+        return 1 if mode != 1 else self._max_threads
 
     def _check_finite(self, array: np.ndarray, what: str) -> None:
         if not np.isfinite(array).all():
