@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
 from pathlib import Path
 
 import pytest
@@ -168,10 +169,23 @@ def test_demo_trains_both_and_reports(tmp_path, two_sources):
         _save_source(tmp_path, env, cfg=dataclasses.replace(SMALL, **_DEFAULT_WIDTHS), seed=4 + i)
         for i, env in enumerate(["Centipede-2", "Hopper"])
     )
-    summary, png = run_demo(dataclasses.replace(cfg, source=big))
+    summary, png, changed = run_demo(dataclasses.replace(cfg, source=big))
     assert set(summary) == {"TURRET transfer", "TURRET from scratch"}
     assert all(t["runs"] == 1 and t["steps"] == 2048 for t in summary.values())
-    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert png.read_bytes()[:4] == b"\x89PNG" and changed == []
+    # Rerunning skips the finished runs; after a source is retrained in place, the rerun
+    # still reports the run made with the saved copy, and names the changed source.
+    again = run_demo(dataclasses.replace(cfg, source=big))
+    assert again.summary == summary and again.changed_sources == []
+    retrained = Path(big[1]).with_name("retrained")
+    retrained.mkdir()
+    shutil.copytree(
+        _save_source(retrained, "Hopper", dataclasses.replace(SMALL, **_DEFAULT_WIDTHS), seed=9),
+        big[1],
+        dirs_exist_ok=True,
+    )
+    stale = run_demo(dataclasses.replace(cfg, source=big))
+    assert stale.summary == summary and stale.changed_sources == [big[1]]
 
 
 _DEFAULT_WIDTHS = {"s_emb_dim": 64, "out_hidden": (64, 64)}

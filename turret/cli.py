@@ -311,7 +311,7 @@ def demo_command(cfg: DemoConfig) -> None:
         bars[label](row)
 
     try:
-        summary, png = run_demo(cfg, progress)
+        summary, png, changed = run_demo(cfg, progress)
     except TrainingStopped as e:
         print(f"demo {e} with a checkpoint; run `turret demo` again to continue")
         sys.exit(e.exit_code)
@@ -326,6 +326,12 @@ def demo_command(cfg: DemoConfig) -> None:
             f"{t['final_mean']:>13.1f}"
         )
     print(f"learning curves: {png}")
+    if changed:
+        print(
+            f"note: the transfer run in {cfg.out_dir} was trained with earlier weights of "
+            f"{', '.join(changed)} (saved in the run), not the current ones. To rerun with the "
+            f"current sources, remove {cfg.out_dir} or pass --out-dir NEW_DIR."
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,7 +3,9 @@
 Trains the target robot twice with the same seed and budget: with adaptive transfer from
 the shipped zoo sources (method ``turret-transfer``) and from scratch (method ``turret``),
 then plots both learning curves and reports jumpstart, area under the curve and final
-return. Rerunning resumes (or skips) the runs already in ``out_dir``.
+return. Rerunning resumes (or skips) the runs already in ``out_dir``; if a source has
+been retrained since the transfer run started, the run keeps the source weights it saved
+and ``DemoResult.changed_sources`` names the source (the CLI says how to rerun).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import tyro
 
@@ -60,10 +62,22 @@ def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
     return runs
 
 
+class DemoResult(NamedTuple):
+    """What ``run_demo`` returns."""
+
+    summary: dict[str, dict[str, float]]
+    """``{label: summarize(...)}``: jumpstart, AUC and final return of each run."""
+    png: Path
+    """The learning-curve plot."""
+    changed_sources: list[str]
+    """Sources that differ from the copies saved in an existing transfer run (see module
+    docstring); empty for a fresh ``out_dir``."""
+
+
 def run_demo(
     cfg: DemoConfig, callback: Callable[[str, dict[str, Any]], None] | None = None
-) -> tuple[dict[str, dict[str, float]], Path]:
-    """Trains both runs, plots them; returns ``({label: summary}, png path)``.
+) -> DemoResult:
+    """Trains both runs, plots them, and summarises them.
 
     Raises:
         TrainingStopped: Ctrl-C / SIGTERM stopped a run (checkpointed; rerun to continue).
@@ -72,6 +86,7 @@ def run_demo(
     from turret.algos.stop import TrainingStopped
 
     runs = demo_runs(cfg)
+    changed: list[str] = []
     for label, (run_cfg, model_cfg) in runs.items():
         result = train(
             run_cfg,
@@ -80,6 +95,7 @@ def run_demo(
         )
         if result.stopped_by:
             raise TrainingStopped(result.stopped_by)
+        changed += getattr(result.policy, "changed_sources", [])
     groups = {label: [run_cfg.run_dir] for label, (run_cfg, _) in runs.items()}
     names = " + ".join(cfg.source)
     png = plot_learning_curves(
@@ -88,4 +104,4 @@ def run_demo(
         title=f"{cfg.target}: transfer from {names} vs scratch (seed {cfg.seed})",
     )
     summary = {label: summarize(dirs, cfg.total_timesteps) for label, dirs in groups.items()}
-    return summary, png
+    return DemoResult(summary, png, changed)

@@ -89,8 +89,37 @@ class TransferPolicy(nn.Module):
         self.register_buffer("perf_omega", torch.full((len(sources),), 1.0 / len(sources)))
         self.register_buffer("perf_evaluations", torch.tensor(0, dtype=torch.int64))
         self._eval_env = None
+        self.changed_sources: list[str] = []
+        """Sources whose weights on disk differ from the run's saved copies (see
+        ``load_state_dict``)."""
         self._omega_sum = torch.zeros(len(sources), dtype=torch.float64)
         self._entropy_sum, self._omega_count = 0.0, 0
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict``, noting sources whose saved weights differ.
+
+        A run's checkpoints hold its sources' weights, so a resumed run (and ``eval`` or
+        ``omega`` of it) uses the sources it was trained with even if the source run
+        directory or zoo entry has been retrained since. That keeps the run consistent,
+        but a user who refreshed a source and reruns expecting the new one should hear of
+        it: the names of such sources are kept in ``changed_sources`` and logged.
+        """
+        self.changed_sources = [
+            name
+            for i, (name, src) in enumerate(zip(self.cfg.sources, self.sources, strict=True))
+            if any(
+                (saved := state_dict.get(f"sources.{i}.{key}")) is not None
+                and (saved.shape != value.shape or not torch.equal(saved, value))
+                for key, value in src.state_dict().items()
+            )
+        ]
+        if self.changed_sources:
+            log.warning(
+                "source(s) %s differ from the weights this run was trained with; it goes on "
+                "with its saved copies. Use a new run directory to train with the current ones.",
+                ", ".join(self.changed_sources),
+            )
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     # ------------------------------------------------------------------ schedule
     @property
