@@ -331,6 +331,24 @@ def test_mlp_hand_derived_gradients_follow_parameters_that_move():
         torch.testing.assert_close(q.grad, g, rtol=1e-4, atol=1e-6)
 
 
+def test_training_limits_numpy_blas_threads_and_restores_them(tmp_path):
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads():
+        return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+
+    if not blas_threads():
+        pytest.skip("numpy has no BLAS that threadpoolctl can see")
+    with threadpool_limits(limits=2, user_api="blas"):  # as on a 2-core machine
+        seen = []
+        train(
+            tiny(tmp_path / "run", torch_threads=1),
+            callback=lambda row: seen.append(blas_threads()),
+        )
+        assert seen and all(s == [1] for s in seen)  # the MLP's matmuls ran on one thread
+        assert blas_threads() == [2]
+
+
 def test_learns_inverted_pendulum(tmp_path):
     # A random policy balances for ~5 steps; PPO reaches the 1000-step cap within 30k steps.
     cfg = RunConfig(

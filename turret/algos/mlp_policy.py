@@ -80,7 +80,7 @@ class MLPPolicy(nn.Module):
         self.actor_mean = mlp(in_features, cfg.hidden_sizes, action_dim, cfg.activation, 0.01)
         self.critic = mlp(in_features, cfg.hidden_sizes, 1, cfg.activation, 1.0)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.init_log_std)))
-        # (data pointers, numpy views) for ppo_gradients; see _numpy_views.
+        # (params, buffers, actor layer count, data pointers, numpy views); _numpy_views.
         self._views: tuple | None = None
 
     def _features(self, obs: Tensor) -> Tensor:

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 from torch import nn
 
 from turret.algos.flat_adam import FlatAdam
@@ -147,6 +148,9 @@ def train(
     global_step = progress["global_step"]
     session_start, session_step = time.perf_counter(), global_step
     stop = StopRequests()
+    # numpy's BLAS (the MLP's minibatch matmuls) gets the same thread budget as torch, so
+    # that its idle worker threads do not compete with env stepping or other trainings.
+    blas = threadpool_limits(limits=cfg.torch_threads, user_api="blas")
     try:
         stop.install()
         for update in range(progress["update"], cfg.num_updates):
@@ -280,6 +284,7 @@ def train(
                 )
                 break
     finally:
+        blas.restore_original_limits()
         stop.restore()
         metrics_log.close()
         envs.close()

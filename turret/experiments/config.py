@@ -92,7 +92,8 @@ class RunConfig:
     """Threads stepping the envs; 0 = measure 1 vs several at the start and keep the faster
     (MuJoCo releases the GIL in mj_step, which pays for heavy robots). Never changes results."""
     torch_threads: int = 1
-    """torch intra-op threads (1 is fastest for small networks on few cores)."""
+    """torch intra-op threads, and numpy's BLAS threads during training (1 is fastest for
+    small networks on few cores)."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
 
