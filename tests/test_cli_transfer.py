@@ -7,10 +7,12 @@ import dataclasses
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_transfer import SMALL, _save_source
 
 from turret.algos.ppo import TIME_COLUMNS, train
+from turret.analysis.omega import rollout_omega
 from turret.cli import main
 from turret.experiments.config import PPOConfig, RunConfig
 from turret.experiments.demo import DemoConfig, run_demo
@@ -83,6 +85,31 @@ def test_transfer_cli_and_omega_plot(tmp_path, two_sources, capsys):
     main(["omega", "--run", str(run), "--max-steps", "20"])
     out = capsys.readouterr().out
     assert "mean omega: Centipede-2" in out and (run / "omega.png").read_bytes()[:4] == b"\x89PNG"
+    assert "||s_emb - s_emb_i||^2 5/50/95%" in out
+
+
+def _softmax_of_inverse(sq_dist, tau, eps=1e-8):
+    logits = 1.0 / (tau * (sq_dist + eps))
+    w = np.exp(logits - logits.max(1, keepdims=True))
+    return w / w.sum(1, keepdims=True)
+
+
+def test_omega_at_another_temperature_reweighs_the_same_episode(tmp_path, two_sources, capsys):
+    run = tmp_path / "run"
+    _transfer_run(run, two_sources, total=64)
+    paper = rollout_omega(run, max_steps=30)
+    sharp = rollout_omega(run, max_steps=30, temperature=0.05)
+    # same episode and distances; weights by hand from them, at the run's tau (1) and 0.05
+    np.testing.assert_array_equal(paper.sq_dist, sharp.sq_dist)
+    assert paper.episode_return == sharp.episode_return and paper.sq_dist.shape[1] == 2
+    np.testing.assert_allclose(paper.omega, _softmax_of_inverse(paper.sq_dist, 1.0), rtol=1e-5)
+    np.testing.assert_allclose(sharp.omega, _softmax_of_inverse(sharp.sq_dist, 0.05), rtol=1e-4)
+    assert np.abs(sharp.omega - paper.omega).max() > 0.01  # the temperature mattered
+    main(["omega", "--run", str(run), "--max-steps", "10", "--temperature", "0.05"])
+    assert "mean omega at tau 0.05" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["omega", "--run", str(run), "--max-steps", "10", "--temperature", "0"])
+    assert e.value.code == 2 and "--temperature must be positive" in capsys.readouterr().err
 
 
 def test_transfer_cli_refuses_bad_sources(tmp_path, capsys):

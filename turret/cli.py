@@ -277,6 +277,10 @@ class OmegaConfig:
     """Seed of the episode's env."""
     max_steps: int = 1000
     """Step cap of the episode."""
+    temperature: float | None = None
+    """Weigh the sources at this omega temperature tau instead of the run's own
+    (--omega-temperature, 1 = the paper), to see what another scale would do; the
+    episode's actions stay the run's."""
 
 
 def omega_command(cfg: OmegaConfig) -> None:
@@ -286,14 +290,23 @@ def omega_command(cfg: OmegaConfig) -> None:
     from turret.analysis.omega import rollout_omega
     from turret.analysis.plots import plot_omega
 
-    omega, names, ret = rollout_omega(cfg.run, cfg.seed, cfg.max_steps)
+    omega, sq_dist, names, ret = rollout_omega(
+        cfg.run, cfg.seed, cfg.max_steps, temperature=cfg.temperature
+    )
     out = cfg.out or Path(cfg.run) / "omega.png"
     labels = [f"source {i}: {n}" for i, n in enumerate(names)]
-    plot_omega(
-        omega, labels, out, f"{Path(cfg.run).name}: omega over one episode, return {ret:.1f}"
-    )
+    tau = "" if cfg.temperature is None else f" at tau {cfg.temperature:g}"
+    title = f"{Path(cfg.run).name}: omega{tau} over one episode, return {ret:.1f}"
+    plot_omega(omega, labels, out, title)
     means = ", ".join(f"{n} {m:.2f}" for n, m in zip(names, np.mean(omega, 0), strict=True))
-    print(f"{len(omega)} steps, return {ret:.1f}; mean omega: {means}")
+    print(f"{len(omega)} steps, return {ret:.1f}; mean omega{tau}: {means}")
+    for i, name in enumerate(names):
+        lo, mid, hi = np.percentile(sq_dist[:, i], [5, 50, 95])
+        w_lo, w_hi = np.percentile(omega[:, i], [5, 95])
+        print(
+            f"  {name}: ||s_emb - s_emb_i||^2 5/50/95% {lo:.4g} / {mid:.4g} / {hi:.4g}; "
+            f"omega 5-95% {w_lo:.3f}-{w_hi:.3f}"
+        )
     print(f"wrote {out}")
 
 

@@ -3,24 +3,39 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from turret.errors import CheckpointError
+from turret.errors import CheckpointError, ConfigError
+
+
+class OmegaRollout(NamedTuple):
+    """One episode of a transfer policy, as ``rollout_omega`` records it."""
+
+    omega: np.ndarray
+    """``[T, S]`` source weights per step."""
+    sq_dist: np.ndarray
+    """``[T, S]`` squared distances ``||s_emb - s_emb_i||^2`` they come from."""
+    source_names: list[str]
+    episode_return: float
+    """Undiscounted return of the episode."""
 
 
 def rollout_omega(
-    run: str | Path, seed: int = 0, max_steps: int = 1000, deterministic: bool = True
-) -> tuple[np.ndarray, list[str], float]:
+    run: str | Path,
+    seed: int = 0,
+    max_steps: int = 1000,
+    deterministic: bool = True,
+    temperature: float | None = None,
+) -> OmegaRollout:
     """Rolls out one episode of a ``turret-transfer`` policy, recording omega per step.
 
     Omega is computed from the policy's own embeddings (or, for the ``performance``
     ablation, its last measured weights) whatever ``p`` is; the actions are the policy's
-    at its saved ``p`` (1 after training: the target network alone).
-
-    Returns:
-        ``omega [T, S]``, the source names, and the episode's undiscounted return.
+    at its saved ``p`` (1 after training: the target network alone), so ``temperature``
+    (see ``TransferPolicy.omega``) changes the recorded weights, not the episode.
     """
     import turret
     from turret.experiments.checkpoint import load_policy
@@ -32,13 +47,17 @@ def rollout_omega(
             f"{run} holds a {meta.get('method')!r} policy; `turret omega` needs a run of "
             "`turret transfer` (method turret-transfer)."
         )
+    if temperature is not None and not temperature > 0:
+        raise ConfigError(f"--temperature must be positive, got {temperature}")
     env = turret.make(meta["env"]["env_id"], obs_mode="graph", **meta["env"].get("env_kwargs", {}))
     obs, _ = env.reset(seed=seed)
-    omegas, total = [], 0.0
+    omegas, distances, total = [], [], 0.0
     with torch.no_grad():
         for _ in range(max_steps):
             x = torch.from_numpy(obs).unsqueeze(0)
-            omegas.append(policy.omega(x)[0].numpy())
+            omega, sq_dist = policy.omega(x, temperature)
+            omegas.append(omega[0].numpy())
+            distances.append(sq_dist[0].numpy())
             dist = policy.distribution(x)
             action = dist.mean if deterministic else dist.sample()
             obs, reward, terminated, truncated, _ = env.step(action[0].numpy())
@@ -46,4 +65,4 @@ def rollout_omega(
             if terminated or truncated:
                 break
     env.close()
-    return np.stack(omegas), list(policy.source_names), total
+    return OmegaRollout(np.stack(omegas), np.stack(distances), list(policy.source_names), total)

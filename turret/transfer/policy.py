@@ -193,11 +193,24 @@ class TransferPolicy(nn.Module):
         )
 
     @torch.no_grad()
-    def omega(self, obs: Tensor) -> Tensor:
-        """``omega [B, S]`` of raw observations, whatever ``p`` is (for analysis)."""
+    def omega(self, obs: Tensor, temperature: float | None = None) -> tuple[Tensor, Tensor]:
+        """Omega of raw observations whatever ``p`` is, and the distances it comes from.
+
+        Args:
+            obs: ``[B, N, F]`` raw observations of the target robot.
+            temperature: Compute the distance weighting at this ``tau`` instead of the
+                run's ``omega_temperature`` (to see what another scale would weigh; the
+                ``performance`` ablation's weights do not depend on it).
+
+        Returns:
+            ``(omega [B, S], squared embedding distances ||s_emb - s_emb_i||^2 [B, S])``.
+        """
         embs, _, _ = self.source_outputs(obs)
         s_emb = self.target.actor.embed(self.target.normalize(obs), self.bias)
-        return self._omega(s_emb, embs)
+        sq_dist = (s_emb.unsqueeze(0) - embs).pow(2).sum(-1).transpose(0, 1)
+        if temperature is None or self.cfg.weighting == "performance":
+            return self._omega(s_emb, embs), sq_dist
+        return transfer_weights(s_emb, embs, self.cfg.eps, temperature), sq_dist
 
     def mixed_outputs(
         self, obs: Tensor, aux: Tensor | None = None, omega: Tensor | None = None
