@@ -54,3 +54,12 @@ def test_reward_scaler_clips_refuses_nan_and_round_trips():
     np.testing.assert_array_equal(copy.returns, scaler.returns)
     with pytest.raises(ValueError, match="non-finite reward"):
         scaler(np.array([np.nan, 0.0, 0.0]), np.zeros(3, dtype=bool))
+
+
+def test_running_norm_numpy_path_equals_forward_bit_for_bit():
+    norm = RunningNorm((4,), clip=2.0)
+    norm.update(torch.randn(300, 4, dtype=torch.float64) * 3 + 1)
+    x = torch.randn(50, 4) * 4  # some entries clip
+    expected = norm(x)
+    assert (expected.abs() == 2.0).any()
+    np.testing.assert_array_equal(norm.normalize_numpy(x.numpy()), expected.numpy())

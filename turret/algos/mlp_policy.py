@@ -80,7 +80,7 @@ class MLPPolicy(nn.Module):
         self.actor_mean = mlp(in_features, cfg.hidden_sizes, action_dim, cfg.activation, 0.01)
         self.critic = mlp(in_features, cfg.hidden_sizes, 1, cfg.activation, 1.0)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.init_log_std)))
-        # (params, buffers, actor layer count, data pointers, numpy views); _numpy_views.
+        # (params, actor layer count, data pointers, numpy views); see _numpy_views.
         self._views: tuple | None = None
 
     def _features(self, obs: Tensor) -> Tensor:
@@ -139,13 +139,9 @@ class MLPPolicy(nn.Module):
         Returns:
             The loss pieces as 0-dim tensors.
         """
-        actor, critic, log_std, log_std_grad, norm = self._numpy_views()
+        actor, critic, log_std, log_std_grad = self._numpy_views()
         act, slope = _NP_ACTIVATIONS[self.cfg.activation], _NP_SLOPES[self.cfg.activation]
-        norm_mean, norm_var = norm
-        x = obs.numpy().reshape(obs.shape[0], -1)
-        std = np.sqrt(norm_var + self.obs_normalizer.eps).astype(np.float32)
-        clip = self.obs_normalizer.clip
-        x = np.minimum(np.maximum((x - norm_mean.astype(np.float32)) / std, -clip), clip)
+        x = self.obs_normalizer.normalize_numpy(obs.numpy()).reshape(obs.shape[0], -1)
         actor_hidden, mean = _mlp_forward(actor, act, x)
         critic_hidden, value = _mlp_forward(critic, act, x)
         inv_std = np.exp(-log_std)
@@ -166,26 +162,25 @@ class MLPPolicy(nn.Module):
         return PPOLoss(*torch.from_numpy(np.array(out, dtype=np.float32)).unbind())
 
     def _numpy_views(self) -> tuple:
-        """Numpy views of the layers (weight, bias, weight.grad, bias.grad), of log_std and
-        its grad, and of the normaliser's mean and var; rebuilt whenever a tensor moved or
-        a ``.grad`` was replaced (``FlatAdam`` re-homes both, ``zero_grad`` may drop them)."""
+        """Numpy views of the layers (weight, bias, weight.grad, bias.grad) and of log_std
+        and its grad; rebuilt whenever a tensor moved or a ``.grad`` was replaced
+        (``FlatAdam`` re-homes both, ``zero_grad`` may drop them)."""
         if self._views is None:
             layers = _linear_layers(self.actor_mean) + _linear_layers(self.critic)
             params = [q for layer in layers for q in layer] + [self.log_std]
-            buffers = [self.obs_normalizer.mean, self.obs_normalizer.var]
-            self._views = (params, buffers, len(_linear_layers(self.actor_mean)), None, None)
-        params, buffers, split, key, views = self._views
+            self._views = (params, len(_linear_layers(self.actor_mean)), None, None)
+        params, split, key, views = self._views
         for q in params:
             if q.grad is None:
                 q.grad = torch.zeros_like(q)
-        tensors = [*params, *(q.grad for q in params), *buffers]
+        tensors = [*params, *(q.grad for q in params)]
         new_key = [t.data_ptr() for t in tensors]
         if new_key != key:
             n = len(params)
             arrays = [t.detach().numpy() for t in tensors]
             layers = [(*arrays[i : i + 2], *arrays[n + i : n + i + 2]) for i in range(0, n - 1, 2)]
-            views = (layers[:split], layers[split:], arrays[n - 1], arrays[2 * n - 1], arrays[-2:])
-            self._views = (params, buffers, split, new_key, views)
+            views = (layers[:split], layers[split:], arrays[n - 1], arrays[2 * n - 1])
+            self._views = (params, split, new_key, views)
         return views
 
 

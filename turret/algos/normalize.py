@@ -62,6 +62,14 @@ class RunningNorm(nn.Module):
         std = torch.sqrt(self.var + self.eps).to(x.dtype)
         return ((x - mean) / std).clamp(-self.clip, self.clip).float()
 
+    def normalize_numpy(self, x: np.ndarray) -> np.ndarray:
+        """``forward`` for a float32 numpy array ``[..., *shape]``, with the same arithmetic
+        (for policies that differentiate themselves in numpy)."""
+        mean = self.mean.numpy().astype(np.float32)
+        std = np.sqrt(self.var.numpy() + self.eps).astype(np.float32)
+        # min/max rather than np.clip: the same values without np.clip's Python wrapper.
+        return np.minimum(np.maximum((x - mean) / std, -self.clip), self.clip)
+
     def extra_repr(self) -> str:
         return f"shape={self.shape}, clip={self.clip}"
 
