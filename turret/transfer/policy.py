@@ -37,6 +37,7 @@ from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.nn.structured import TurretPolicy, adjacency_tensor, graph_bias
 from turret.transfer.config import TransferConfig
 from turret.transfer.weights import (
+    embedding_sq_distances,
     entropy,
     lateral_mix,
     p_schedule,
@@ -185,12 +186,13 @@ class TransferPolicy(nn.Module):
         return parts[0], parts[1 : 1 + J], parts[1 + J :]
 
     # ------------------------------------------------------------------ mixing
-    def _omega(self, s_emb: Tensor, s_emb_sources: Tensor) -> Tensor:
+    def _omega(
+        self, s_emb: Tensor, s_emb_sources: Tensor, temperature: float | None = None
+    ) -> Tensor:
         if self.cfg.weighting == "performance":
             return self.perf_omega.expand(s_emb.shape[0], -1)
-        return transfer_weights(
-            s_emb.detach(), s_emb_sources, self.cfg.eps, self.cfg.omega_temperature
-        )
+        tau = self.cfg.omega_temperature if temperature is None else temperature
+        return transfer_weights(s_emb.detach(), s_emb_sources, self.cfg.eps, tau)
 
     @torch.no_grad()
     def omega(self, obs: Tensor, temperature: float | None = None) -> tuple[Tensor, Tensor]:
@@ -207,10 +209,8 @@ class TransferPolicy(nn.Module):
         """
         embs, _, _ = self.source_outputs(obs)
         s_emb = self.target.actor.embed(self.target.normalize(obs), self.bias)
-        sq_dist = (s_emb.unsqueeze(0) - embs).pow(2).sum(-1).transpose(0, 1)
-        if temperature is None or self.cfg.weighting == "performance":
-            return self._omega(s_emb, embs), sq_dist
-        return transfer_weights(s_emb, embs, self.cfg.eps, temperature), sq_dist
+        sq_dist = embedding_sq_distances(s_emb, embs).transpose(0, 1)
+        return self._omega(s_emb, embs, temperature), sq_dist
 
     def mixed_outputs(
         self, obs: Tensor, aux: Tensor | None = None, omega: Tensor | None = None

@@ -39,13 +39,18 @@ def transfer_weights(
         ``omega [B, S]``: non-negative, sums to 1 over sources; the nearest source gets the
         largest weight.
     """
+    sq_dist = embedding_sq_distances(s_emb, s_emb_sources)
+    return torch.softmax(1.0 / (temperature * (sq_dist + eps)), dim=0).transpose(0, 1)
+
+
+def embedding_sq_distances(s_emb: Tensor, s_emb_sources: Tensor) -> Tensor:
+    """``||s_emb - s_emb_i||^2`` as ``[S, B]``, for ``s_emb [B, D]`` and ``[S, B, D]``."""
     if s_emb_sources.dim() != 3 or s_emb_sources.shape[1:] != s_emb.shape:
         raise ValueError(
             f"s_emb_sources must be [S, B, D] with [B, D] = {tuple(s_emb.shape)}, got "
             f"{tuple(s_emb_sources.shape)}"
         )
-    sq_dist = (s_emb.unsqueeze(0) - s_emb_sources).pow(2).sum(-1)  # [S, B]
-    return torch.softmax(1.0 / (temperature * (sq_dist + eps)), dim=0).transpose(0, 1)
+    return (s_emb.unsqueeze(0) - s_emb_sources).pow(2).sum(-1)
 
 
 def lateral_mix(z: Tensor, z_sources: Tensor, omega: Tensor, p: float) -> Tensor:
