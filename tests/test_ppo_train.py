@@ -12,7 +12,7 @@ import torch
 
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.mlp_policy import MLPConfig, MLPPolicy
-from turret.algos.policy import MethodSpec, evaluate_actions, register_method
+from turret.algos.policy import MethodSpec, evaluate_actions, evaluate_rollout, register_method
 from turret.algos.ppo import TIME_COLUMNS, evaluate, minibatch_gradients, train
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import TurretError
@@ -250,6 +250,33 @@ def test_mlp_evaluate_actions_matches_distribution_and_value():
     torch.testing.assert_close(logp, dist.log_prob(actions).sum(-1))
     torch.testing.assert_close(ent, dist.entropy().sum(-1))
     torch.testing.assert_close(value, policy.value(obs))
+
+
+def test_evaluate_rollout_reuses_values_where_episodes_go_on():
+    torch.manual_seed(0)
+    policy = MLPPolicy((4,), 2)
+    T, E = 6, 3
+    obs, actions = torch.randn(T, E, 4), torch.randn(T, E, 2)
+    dones = torch.zeros(T, E, dtype=torch.bool)
+    dones[2, 0] = dones[4, 1] = True
+    next_obs = torch.cat([obs[1:], torch.randn(1, E, 4)])  # what VecEnv returns ...
+    next_obs[dones] = torch.randn(int(dones.sum()), 4)  # ... with final obs where done
+    seen = []
+    value = policy.value
+
+    def counting_value(o):
+        seen.append(o.shape[0])
+        return value(o)
+
+    policy.value = counting_value
+    ev = evaluate_rollout(policy, obs, actions, next_obs, dones, chunk=4)
+    # the value net ran only on the last step (E) and the two final observations
+    assert sum(seen) == E + 2 and max(seen) <= 4
+    torch.testing.assert_close(ev.next_values, value(next_obs.reshape(-1, 4)).reshape(T, E))
+    logp, _, values = evaluate_actions(policy, obs.reshape(-1, 4), actions.reshape(-1, 2))
+    torch.testing.assert_close(ev.values, values.reshape(T, E))
+    torch.testing.assert_close(ev.log_probs, logp)
+    assert ev.aux is None
 
 
 @pytest.mark.parametrize(

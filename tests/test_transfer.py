@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import turret
-from turret.algos.policy import EnvInfo
+from turret.algos.policy import EnvInfo, evaluate_rollout
 from turret.errors import CheckpointError, ConfigError
 from turret.experiments.checkpoint import policy_meta, save_policy
 from turret.nn.structured import StructuredConfig, make_turret_policy
@@ -202,6 +202,41 @@ def test_cached_rollout_aux_equals_recomputation(sources):
         assert torch.allclose(a, b, atol=1e-6)
     dist = policy.distribution(obs)
     assert torch.allclose(fresh[0], dist.log_prob(actions).sum(-1), atol=1e-5)
+
+
+def test_rollout_actions_run_no_value_network(sources):
+    policy = _transfer(sources[:2])
+    policy.set_training_progress(0.1)
+    policy.eval()
+    critic_calls = []
+    for net in [policy.target.critic, *(src.critic for src in policy.sources)]:
+        net.G.register_forward_hook(lambda *_: critic_calls.append(1))
+    obs = _obs()
+    mean = policy.distribution(obs).mean
+    assert critic_calls == []
+    assert torch.equal(mean, policy.mixed_outputs(obs)[0])
+    assert len(critic_calls) == 3  # mixed_outputs with its value: target + 2 sources
+
+
+def test_evaluate_rollout_of_a_transfer_matches_whole_batch_passes(sources):
+    policy = _transfer(sources[:2])
+    policy.set_training_progress(0.1)
+    policy.eval()
+    T, E = 5, 3
+    obs = _obs(batch=T * E).reshape(T, E, *_info("Centipede-5").obs_shape)
+    actions = torch.randn(T, E, policy.target.log_std.numel())
+    dones = torch.zeros(T, E, dtype=torch.bool)
+    dones[1, 2] = True
+    next_obs = torch.cat([obs[1:], torch.randn_like(obs[:1])])
+    next_obs[1, 2] = torch.randn_like(next_obs[1, 2])  # a final observation, not obs[2, 2]
+    ev = evaluate_rollout(policy, obs, actions, next_obs, dones, chunk=4)
+    flat = obs.reshape(T * E, *obs.shape[2:])
+    assert torch.allclose(ev.aux, policy.rollout_aux(flat), atol=1e-6)
+    logp, _, values = policy.evaluate_actions(flat, actions.reshape(T * E, -1))
+    assert torch.allclose(ev.log_probs, logp, atol=1e-5)
+    assert torch.allclose(ev.values, values.reshape(T, E), atol=1e-6)
+    expected_next = policy.value(next_obs.reshape(T * E, *obs.shape[2:])).reshape(T, E)
+    assert torch.allclose(ev.next_values, expected_next, atol=1e-6)
 
 
 def test_gradients_reach_the_target_only(sources):

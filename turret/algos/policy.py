@@ -24,6 +24,7 @@ import importlib
 from collections.abc import Callable
 from typing import Any, Literal, Protocol, runtime_checkable
 
+import torch
 from torch import Tensor
 from torch.distributions import Normal
 
@@ -145,3 +146,68 @@ def evaluate_actions(
         return policy.evaluate_actions(obs, actions)
     dist = policy.distribution(obs)
     return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), policy.value(obs)
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutEvaluation:
+    """What PPO needs of a rollout before its epochs, from ``evaluate_rollout``."""
+
+    aux: Tensor | None
+    """``[T*E, K]`` from the policy's ``rollout_aux``, or None (no hook, or it declined)."""
+    log_probs: Tensor
+    """``[T*E]`` log-probabilities of the rollout's actions."""
+    values: Tensor
+    """``[T, E]`` ``V(s_t)``."""
+    next_values: Tensor
+    """``[T, E]`` ``V(s_{t+1})`` of the observation after each step (the final one where
+    an episode ended)."""
+
+
+@torch.no_grad()
+def evaluate_rollout(
+    policy: Policy,
+    obs: Tensor,
+    actions: Tensor,
+    next_obs: Tensor,
+    dones: Tensor,
+    chunk: int,
+) -> RolloutEvaluation:
+    """Log-probabilities and values of a rollout, and the value after every step.
+
+    The networks run on chunks of ``chunk`` samples: on CPU a structured network's
+    per-sample cost at a batch of 2048 is 25-40% above that at 64 (cache), and chunks bound
+    the memory of the attention tensors.
+
+    ``V(s_{t+1})`` is not recomputed where the episode goes on: there ``next_obs[t]`` is
+    ``obs[t + 1]``, the same input, so its value is ``values[t + 1]``. The value network
+    runs only on the last step's next observations and on the final observations of the
+    episodes that ended. For a transfer policy that skips a second pass of every source.
+
+    Args:
+        policy: The policy, with its normaliser already updated for this rollout.
+        obs: ``[T, E, *obs_shape]`` raw observations the actions were taken in.
+        actions: ``[T, E, A]``.
+        next_obs: ``[T, E, *obs_shape]`` the observation each step returned; must equal
+            ``obs[t + 1]`` wherever ``dones[t]`` is False (``VecEnv`` guarantees it).
+        dones: ``[T, E]`` bool, the episode ended (terminated or truncated) at step t.
+        chunk: Samples per network call.
+    """
+    T, E = dones.shape
+    flat_obs = obs.reshape(T * E, *obs.shape[2:])
+    obs_chunks = flat_obs.split(chunk)
+    rollout_aux = getattr(policy, "rollout_aux", None)
+    aux_chunks = [rollout_aux(o) for o in obs_chunks] if rollout_aux is not None else [None]
+    aux = None if aux_chunks[0] is None else torch.cat(aux_chunks)
+    aux_chunks = aux.split(chunk) if aux is not None else [None] * len(obs_chunks)
+    parts = zip(obs_chunks, actions.reshape(T * E, -1).split(chunk), aux_chunks, strict=True)
+    evaluated = [evaluate_actions(policy, o, a, x) for o, a, x in parts]
+    log_probs = torch.cat([e[0] for e in evaluated])
+    values = torch.cat([e[2] for e in evaluated]).reshape(T, E)
+
+    fresh = dones.clone()
+    fresh[-1] = True
+    next_values = torch.empty_like(values)
+    next_values[:-1] = values[1:]
+    where = fresh.nonzero(as_tuple=True)
+    next_values[where] = torch.cat([policy.value(o) for o in next_obs[where].split(chunk)])
+    return RolloutEvaluation(aux, log_probs, values, next_values)

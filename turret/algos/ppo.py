@@ -7,9 +7,10 @@ choices (SPEC §5):
   actions sampled from ``policy.distribution`` for all envs in one batched call.
 - The observation normaliser inside the policy is frozen during a rollout and updated with
   the rollout's observations right after it; log-probabilities and values of the rollout
-  are then computed in one batched pass with the updated statistics, so the PPO ratio is
-  1 at the first minibatch (to float32 rounding where a policy differentiates itself in
-  numpy), and GAE, SGD and the next rollout share one normaliser.
+  are then computed with the updated statistics (``evaluate_rollout``, in minibatch-sized
+  chunks), so the PPO ratio is 1 at the first minibatch (to float32 rounding where a
+  policy differentiates itself in numpy), and GAE, SGD and the next rollout share one
+  normaliser.
 - Rewards are scaled by the running std of the discounted return (``RewardScaler``).
 - Truncated episodes are bootstrapped from the real final observation, terminated ones
   are not (``compute_gae``).
@@ -35,7 +36,14 @@ from torch import nn
 
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
-from turret.algos.policy import EnvInfo, MethodSpec, Policy, evaluate_actions, get_method
+from turret.algos.policy import (
+    EnvInfo,
+    MethodSpec,
+    Policy,
+    evaluate_actions,
+    evaluate_rollout,
+    get_method,
+)
 from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_loss
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv, make_env
@@ -192,14 +200,15 @@ def train(
             with torch.no_grad():
                 if p.norm_obs:
                     policy.obs_normalizer.update(b_obs)
-                # Per-sample inputs a policy computes once per rollout (a transfer's frozen
-                # sources); they travel with their samples through the minibatches.
-                b_aux = policy.rollout_aux(b_obs) if hasattr(policy, "rollout_aux") else None
-                b_logprobs, _, b_values = evaluate_actions(policy, b_obs, b_actions, b_aux)
-                next_values = policy.value(next_obs_buf.reshape(T * E, *envs.obs_shape))
+                # b_aux: per-sample inputs a policy computes once per rollout (a transfer's
+                # frozen sources); they travel with their samples through the minibatches.
+                ev = evaluate_rollout(
+                    policy, obs_buf, actions_buf, next_obs_buf, dones_buf, p.minibatch_size
+                )
+                b_aux, b_logprobs, b_values = ev.aux, ev.log_probs, ev.values.reshape(-1)
                 advantages, returns = compute_gae(
-                    rewards_buf, b_values.reshape(T, E), next_values.reshape(T, E),
-                    terminated_buf, dones_buf, p.gamma, p.gae_lambda,
+                    rewards_buf, ev.values, ev.next_values, terminated_buf, dones_buf,
+                    p.gamma, p.gae_lambda,
                 )  # fmt: skip
             b_returns = returns.reshape(-1)
 

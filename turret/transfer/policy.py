@@ -148,12 +148,19 @@ class TransferPolicy(nn.Module):
 
     # ------------------------------------------------------------------ sources
     @torch.no_grad()
-    def source_outputs(self, obs: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+    def source_outputs(
+        self, obs: Tensor, critic: bool = True
+    ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         """Every source on the target's graph, each through its own normaliser.
+
+        Args:
+            obs: ``[B, N, F]`` raw observations of the target robot.
+            critic: Also run the sources' value networks (not needed for actions).
 
         Returns:
             ``s_emb_i [S, B, D]``, the actor pre-activations ``[S, B, H_j]`` per hidden
-            layer ``j`` of ``F_out``, and the value head's likewise.
+            layer ``j`` of ``F_out``, and the value head's likewise (``[]`` without
+            ``critic``).
         """
         embs, actor_z, critic_z = [], [], []
         for src in self.sources:
@@ -161,7 +168,9 @@ class TransferPolicy(nn.Module):
             a = src.actor.run(x, self.bias)
             embs.append(a.s_emb)
             actor_z.append(a.hidden)
-            critic_z.append(src.critic.hidden_preactivations(src.critic.embed(x, self.bias)))
+            if critic:
+                s_val = src.critic.embed(x, self.bias)
+                critic_z.append(src.critic.hidden_preactivations(s_val))
         stack = lambda zs: [torch.stack(layer) for layer in zip(*zs, strict=True)]  # noqa: E731
         return torch.stack(embs), stack(actor_z), stack(critic_z)
 
@@ -207,24 +216,36 @@ class TransferPolicy(nn.Module):
         Returns:
             ``(omega [B, S], squared embedding distances ||s_emb - s_emb_i||^2 [B, S])``.
         """
-        embs, _, _ = self.source_outputs(obs)
+        embs, _, _ = self.source_outputs(obs, critic=False)
         s_emb = self.target.actor.embed(self.target.normalize(obs), self.bias)
         sq_dist = embedding_sq_distances(s_emb, embs).transpose(0, 1)
         return self._omega(s_emb, embs, temperature), sq_dist
 
     def mixed_outputs(
-        self, obs: Tensor, aux: Tensor | None = None, omega: Tensor | None = None
-    ) -> tuple[Tensor, Tensor, Tensor]:
+        self,
+        obs: Tensor,
+        aux: Tensor | None = None,
+        omega: Tensor | None = None,
+        critic: bool = True,
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
         """``(action mean [B, A], value [B], omega [B, S])`` with lateral mixing.
 
         ``omega`` overrides the weights (the performance ablation's one-hot rollouts).
+        ``critic=False`` skips every value network (target's and sources') and returns
+        None for the value: a rollout step needs only the actions, and the value networks
+        are half the work.
         """
         p = float(self.p)
-        embs, actor_z, critic_z = self.source_outputs(obs) if aux is None else self._unpack_aux(aux)
+        if aux is None:
+            embs, actor_z, critic_z = self.source_outputs(obs, critic=critic)
+        else:
+            embs, actor_z, critic_z = self._unpack_aux(aux)
         x = self.target.normalize(obs)
         s_emb = self.target.actor.embed(x, self.bias)
         omega = self._omega(s_emb, embs) if omega is None else omega
         mean = self.target.actor.head(s_emb, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
+        if not critic:
+            return mean, None, omega
         s_val = self.target.critic.embed(x, self.bias)
         value = self.target.critic.head(s_val, lambda j, z: lateral_mix(z, critic_z[j], omega, p))
         return mean, value.squeeze(-1), omega
@@ -232,7 +253,7 @@ class TransferPolicy(nn.Module):
     def distribution(self, obs: Tensor) -> Normal:
         if self.independent:
             return self.target.distribution(obs)
-        mean, _, omega = self.mixed_outputs(obs)
+        mean, _, omega = self.mixed_outputs(obs, critic=False)
         if not self.training:  # rollout statistics for training_metrics
             self._omega_sum += omega.detach().sum(0).double()
             self._entropy_sum += float(entropy(omega.detach()).sum())
@@ -274,7 +295,7 @@ class TransferPolicy(nn.Module):
                 obs, _ = self._eval_env.reset(seed=seed)
                 for _ in range(self.cfg.perf_max_steps):
                     x = torch.from_numpy(obs).unsqueeze(0)
-                    mean, _, _ = self.mixed_outputs(x, omega=one_hot)
+                    mean, _, _ = self.mixed_outputs(x, omega=one_hot, critic=False)
                     obs, r, term, trunc, _ = self._eval_env.step(mean[0].numpy())
                     total += float(r)
                     if term or trunc:
