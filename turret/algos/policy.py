@@ -175,8 +175,8 @@ def evaluate_rollout(
     """Log-probabilities and values of a rollout, and the value after every step.
 
     The networks run on chunks of ``chunk`` samples: on CPU a structured network's
-    per-sample cost at a batch of 2048 is 25-40% above that at 64 (cache), and chunks bound
-    the memory of the attention tensors.
+    per-sample cost at a batch of 2048 is about a third above that at 64 (cache; measured
+    on Centipede-12), and chunks bound the memory of the attention tensors.
 
     ``V(s_{t+1})`` is not recomputed where the episode goes on: there ``next_obs[t]`` is
     ``obs[t + 1]``, the same input, so its value is ``values[t + 1]``. The value network
@@ -191,14 +191,18 @@ def evaluate_rollout(
             ``obs[t + 1]`` wherever ``dones[t]`` is False (``VecEnv`` guarantees it).
         dones: ``[T, E]`` bool, the episode ended (terminated or truncated) at step t.
         chunk: Samples per network call.
+
+    Returns:
+        A ``RolloutEvaluation``; its ``aux`` travels with its samples to the minibatches.
     """
     T, E = dones.shape
     flat_obs = obs.reshape(T * E, *obs.shape[2:])
     obs_chunks = flat_obs.split(chunk)
     rollout_aux = getattr(policy, "rollout_aux", None)
-    aux_chunks = [rollout_aux(o) for o in obs_chunks] if rollout_aux is not None else [None]
+    aux_chunks = [rollout_aux(o) for o in obs_chunks] if rollout_aux is not None else []
+    if not aux_chunks or aux_chunks[0] is None:  # no hook, or it declined (a transfer at p=1)
+        aux_chunks = [None] * len(obs_chunks)
     aux = None if aux_chunks[0] is None else torch.cat(aux_chunks)
-    aux_chunks = aux.split(chunk) if aux is not None else [None] * len(obs_chunks)
     parts = zip(obs_chunks, actions.reshape(T * E, -1).split(chunk), aux_chunks, strict=True)
     evaluated = [evaluate_actions(policy, o, a, x) for o, a, x in parts]
     log_probs = torch.cat([e[0] for e in evaluated])
