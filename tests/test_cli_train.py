@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -66,10 +67,14 @@ def test_train_writes_the_run_directory(finished_run):
     assert not list(finished_run.rglob(".*.tmp*"))  # no temp files left behind
 
 
-def test_eval_prints_mean_and_std(finished_run, capsys):
+def test_eval_prints_mean_std_min_max(finished_run, capsys):
     main(["eval", "--run", str(finished_run), "--episodes", "3"])
     out = capsys.readouterr().out
-    assert "return over 3 episodes: mean" in out and "std" in out
+    found = re.search(r"return over 3 episodes: mean (\S+)  std (\S+)  min (\S+)  max (\S+)", out)
+    assert found, out
+    mean, std, lo, hi = map(float, found.groups())
+    assert lo <= mean <= hi
+    assert 0 <= std <= (hi - lo) / 2 + 0.01  # a population std is at most half the range
 
 
 @pytest.mark.parametrize(

@@ -212,6 +212,7 @@ def eval_command(cfg: EvalConfig) -> None:
     print(f"{env_id}: {meta['method']} after {meta.get('global_step', '?')} steps")
     print(
         f"return over {cfg.episodes} episodes: mean {np.mean(returns):.2f}  std {np.std(returns):.2f}"
+        f"  min {np.min(returns):.2f}  max {np.max(returns):.2f}"
     )
 
 
