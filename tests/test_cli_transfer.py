@@ -79,13 +79,17 @@ def test_transfer_cli_and_omega_plot(tmp_path, two_sources, capsys):
         "--total-timesteps", "128", "--num-envs", "4", "--ppo.steps-per-update", "64",
         "--ppo.num-minibatches", "2", "--model.hidden", "16", "--model.heads", "2",
         "--model.readout-heads", "2", "--model.s-emb-dim", "8", "--model.out-hidden", "12", "10",
-        "--run-dir", str(run),
+        "--omega-distance", "relative", "--omega-temperature", "0.5", "--run-dir", str(run),
     ])  # fmt: skip
     assert (run / "model.safetensors").is_file()
     main(["omega", "--run", str(run), "--max-steps", "20"])
     out = capsys.readouterr().out
     assert "mean omega: Centipede-2" in out and (run / "omega.png").read_bytes()[:4] == b"\x89PNG"
     assert "||s_emb - s_emb_i||^2 5/50/95%" in out
+    # the weighting flags reached the policy: the run weighs by relative d^2 at tau 0.5
+    rec = rollout_omega(run, max_steps=20)
+    by_hand = _softmax_of_inverse(rec.sq_dist / rec.sq_dist.mean(1, keepdims=True), 0.5)
+    np.testing.assert_allclose(rec.omega, by_hand, rtol=1e-5)
 
 
 def _softmax_of_inverse(sq_dist, tau, eps=1e-8):
@@ -110,6 +114,22 @@ def test_omega_at_another_temperature_reweighs_the_same_episode(tmp_path, two_so
     with pytest.raises(SystemExit) as e:
         main(["omega", "--run", str(run), "--max-steps", "10", "--temperature", "0"])
     assert e.value.code == 2 and "--temperature must be positive" in capsys.readouterr().err
+
+
+def test_omega_with_relative_distances_reweighs_the_same_episode(tmp_path, two_sources, capsys):
+    run = tmp_path / "run"
+    _transfer_run(run, two_sources, total=64)
+    paper = rollout_omega(run, max_steps=30)
+    rel = rollout_omega(run, max_steps=30, distance="relative")
+    np.testing.assert_array_equal(paper.sq_dist, rel.sq_dist)
+    assert paper.episode_return == rel.episode_return
+    by_hand = _softmax_of_inverse(rel.sq_dist / rel.sq_dist.mean(1, keepdims=True), 1.0)
+    np.testing.assert_allclose(rel.omega, by_hand, rtol=1e-5)
+    main(["omega", "--run", str(run), "--max-steps", "10", "--distance", "relative"])
+    assert "mean omega (relative d^2)" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["omega", "--run", str(run), "--max-steps", "10", "--distance", "cosine"])
+    assert e.value.code == 2
 
 
 def test_transfer_cli_refuses_bad_sources(tmp_path, capsys):

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from turret.algos.evaluate import evaluate
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.mlp_policy import MLPConfig, MLPPolicy
 from turret.algos.policy import MethodSpec, evaluate_actions, evaluate_rollout, register_method
-from turret.algos.ppo import TIME_COLUMNS, evaluate, minibatch_gradients, train
+from turret.algos.ppo import TIME_COLUMNS, minibatch_gradients, train
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import TurretError
 from turret.experiments.checkpoint import load_checkpoint, load_policy

@@ -111,6 +111,43 @@ def test_omega_temperature_must_be_positive():
         TransferConfig(sources=("x",), omega_temperature=0.0)
 
 
+def test_relative_omega_by_hand_and_scale_free():
+    s_emb = torch.tensor([[0.0, 0.0]])
+    srcs = torch.tensor([[[1.0, 0.0]], [[0.0, 3.0]]])  # d^2 = 1 and 9, mean 5
+    omega = transfer_weights(s_emb, srcs, eps=0.0, relative=True)  # 1/0.2 and 1/1.8
+    e1, e2 = math.exp(5.0), math.exp(1 / 1.8)
+    assert omega[0].tolist() == pytest.approx([e1 / (e1 + e2), e2 / (e1 + e2)])
+    # a common scale of the embeddings changes nothing (the paper's omega goes uniform)
+    for c in (0.01, 30.0):
+        assert torch.allclose(transfer_weights(s_emb * c, srcs * c, relative=True), omega)
+    assert entropy(transfer_weights(s_emb * 30, srcs * 30)).item() > math.log(2) - 1e-3
+    assert torch.allclose(transfer_weights(s_emb, srcs * 0.5, relative=True, temperature=2.0),
+                          transfer_weights(s_emb, srcs, relative=True, temperature=2.0))  # fmt: skip
+
+
+def test_relative_omega_sums_to_one_nearest_wins_and_degenerate_cases():
+    torch.manual_seed(0)
+    s_emb = torch.randn(32, 8) * 40  # the C12 grid's scale: d^2 in the hundreds
+    srcs = s_emb + torch.randn(3, 32, 8) * torch.tensor([8.0, 4.0, 12.0]).view(3, 1, 1)
+    omega = transfer_weights(s_emb, srcs, relative=True)
+    assert torch.allclose(omega.sum(1), torch.ones(32)) and (omega >= 0).all()
+    d2 = (srcs - s_emb).pow(2).sum(-1).T  # [B, S]
+    assert torch.equal(omega.argmax(1), d2.argmin(1))
+    assert torch.equal(omega.argsort(1), d2.argsort(1, descending=True))  # order preserved
+    # informative, unlike the paper's omega at this scale (d^2 of 100-1000: uniform)
+    assert entropy(omega).mean() < math.log(3) - 0.3
+    assert entropy(transfer_weights(s_emb, srcs)).min() > math.log(3) - 1e-3
+    # every source on the target: uniform, no NaN; one source: weight 1
+    same = transfer_weights(s_emb, s_emb.expand(3, -1, -1).clone(), relative=True)
+    assert torch.allclose(same, torch.full((32, 3), 1 / 3))
+    assert (transfer_weights(s_emb, srcs[:1], relative=True) == 1).all()
+
+
+def test_omega_distance_must_be_known():
+    with pytest.raises(ConfigError, match="omega_distance must be 'absolute'"):
+        TransferConfig(sources=("x",), omega_distance="cosine")
+
+
 def test_lateral_mix_by_hand():
     z = torch.tensor([[1.0, -1.0]])
     z_src = torch.tensor([[[2.0, 0.0]], [[4.0, 2.0]]])
@@ -263,6 +300,21 @@ def test_training_metrics(sources):
     assert len(omegas) == 2 and sum(omegas) == pytest.approx(1.0)
     assert 0.0 <= row["transfer/omega_entropy"] <= math.log(2) + 1e-9
     assert "transfer/omega_0_Centipede-4" in row and "transfer/omega_1_Hopper" in row
+
+
+def test_relative_distance_changes_only_omega(sources):
+    paper = _transfer(sources[:2])
+    rel = _transfer(sources[:2], omega_distance="relative")
+    obs = _obs()
+    embs = paper.source_outputs(obs)[0]
+    s_emb = paper.target.embed(paper.target.normalize(obs))
+    _, _, omega_rel = rel.mixed_outputs(obs)
+    assert torch.allclose(omega_rel, transfer_weights(s_emb, embs, relative=True), atol=1e-6)
+    _, _, omega_paper = paper.mixed_outputs(obs)
+    assert torch.allclose(omega_paper, transfer_weights(s_emb, embs), atol=1e-6)
+    assert not torch.allclose(omega_rel, omega_paper, atol=1e-3)
+    # the analysis override gives the same weights from the paper's run
+    assert torch.allclose(paper.omega(obs, distance="relative")[0], omega_rel, atol=1e-6)
 
 
 # ---------------------------------------------------------------- ablations

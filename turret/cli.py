@@ -143,6 +143,8 @@ class TransferCommand:
     """Fraction of training over which p rises linearly to 1 (then sources are dropped)."""
     omega_temperature: float = 1.0
     """omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller sharpens (docs/transfer.md)."""
+    omega_distance: Literal["absolute", "relative"] = "absolute"
+    """absolute: d^2 as in the paper; relative: d^2 over its mean across sources (scale-free)."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The target's structured network (``--propagation mean``: "w/o attention")."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -156,7 +158,7 @@ def transfer_command(cfg: TransferCommand) -> None:
     model = TransferConfig(
         sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
         p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
-        target=cfg.model,
+        omega_distance=cfg.omega_distance, target=cfg.model,
     )  # fmt: skip
     run = RunConfig(
         env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",
@@ -189,7 +191,7 @@ def eval_command(cfg: EvalConfig) -> None:
     """Evaluate a trained policy and print the mean and std of its return."""
     import numpy as np
 
-    from turret.algos.ppo import evaluate
+    from turret.algos.evaluate import evaluate
     from turret.experiments.checkpoint import load_policy
     from turret.experiments.config import parse_env_kwargs
 
@@ -282,6 +284,8 @@ class OmegaConfig:
     """Weigh the sources at this omega temperature tau instead of the run's own
     (--omega-temperature, 1 = the paper), to see what another scale would do; the
     episode's actions stay the run's."""
+    distance: Literal["absolute", "relative"] | None = None
+    """Weigh the sources with this --omega-distance instead of the run's own."""
 
 
 def omega_command(cfg: OmegaConfig) -> None:
@@ -292,11 +296,12 @@ def omega_command(cfg: OmegaConfig) -> None:
     from turret.analysis.plots import plot_omega
 
     omega, sq_dist, names, ret = rollout_omega(
-        cfg.run, cfg.seed, cfg.max_steps, temperature=cfg.temperature
+        cfg.run, cfg.seed, cfg.max_steps, temperature=cfg.temperature, distance=cfg.distance
     )
     out = cfg.out or Path(cfg.run) / "omega.png"
     labels = [f"source {i}: {n}" for i, n in enumerate(names)]
     tau = "" if cfg.temperature is None else f" at tau {cfg.temperature:g}"
+    tau += "" if cfg.distance is None else f" ({cfg.distance} d^2)"
     title = f"{Path(cfg.run).name}: omega{tau} over one episode, return {ret:.1f}"
     plot_omega(omega, labels, out, title)
     means = ", ".join(f"{n} {m:.2f}" for n, m in zip(names, np.mean(omega, 0), strict=True))

@@ -29,13 +29,15 @@ def rollout_omega(
     max_steps: int = 1000,
     deterministic: bool = True,
     temperature: float | None = None,
+    distance: str | None = None,
 ) -> OmegaRollout:
     """Rolls out one episode of a ``turret-transfer`` policy, recording omega per step.
 
     Omega is computed from the policy's own embeddings (or, for the ``performance``
     ablation, its last measured weights) whatever ``p`` is; the actions are the policy's
     at its saved ``p`` (1 after training: the target network alone), so ``temperature``
-    (see ``TransferPolicy.omega``) changes the recorded weights, not the episode.
+    and ``distance`` (see ``TransferPolicy.omega``) change the recorded weights, not the
+    episode.
     """
     import turret
     from turret.experiments.checkpoint import load_policy
@@ -49,13 +51,15 @@ def rollout_omega(
         )
     if temperature is not None and not temperature > 0:
         raise ConfigError(f"--temperature must be positive, got {temperature}")
+    if distance not in (None, "absolute", "relative"):
+        raise ConfigError(f"--distance must be 'absolute' or 'relative', got {distance!r}")
     env = turret.make(meta["env"]["env_id"], obs_mode="graph", **meta["env"].get("env_kwargs", {}))
     obs, _ = env.reset(seed=seed)
     omegas, distances, total = [], [], 0.0
     with torch.no_grad():
         for _ in range(max_steps):
             x = torch.from_numpy(obs).unsqueeze(0)
-            omega, sq_dist = policy.omega(x, temperature)
+            omega, sq_dist = policy.omega(x, temperature, distance)
             omegas.append(omega[0].numpy())
             distances.append(sq_dist[0].numpy())
             dist = policy.distribution(x)

@@ -29,6 +29,10 @@ class TransferConfig:
     omega_temperature: float = 1.0
     """``distance`` weighting: omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller
     sharpens omega when embeddings are far apart (an extension, docs/transfer.md)."""
+    omega_distance: Literal["absolute", "relative"] = "absolute"
+    """``distance`` weighting: ``absolute`` inverts d_i^2 as the paper does; ``relative``
+    inverts d_i^2 / mean over sources of d^2 at the same state, so omega does not depend
+    on the embedding scale (an extension, docs/transfer.md)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -47,6 +51,11 @@ class TransferConfig:
         if self.weighting not in ("distance", "performance"):
             raise ConfigError(
                 f"weighting must be 'distance' or 'performance', got {self.weighting!r}"
+            )
+        if self.omega_distance not in ("absolute", "relative"):
+            raise ConfigError(
+                f"omega_distance must be 'absolute' (the paper) or 'relative', got "
+                f"{self.omega_distance!r}"
             )
         if not self.omega_temperature > 0:
             raise ConfigError(

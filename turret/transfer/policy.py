@@ -196,15 +196,22 @@ class TransferPolicy(nn.Module):
 
     # ------------------------------------------------------------------ mixing
     def _omega(
-        self, s_emb: Tensor, s_emb_sources: Tensor, temperature: float | None = None
+        self,
+        s_emb: Tensor,
+        s_emb_sources: Tensor,
+        temperature: float | None = None,
+        distance: str | None = None,
     ) -> Tensor:
         if self.cfg.weighting == "performance":
             return self.perf_omega.expand(s_emb.shape[0], -1)
         tau = self.cfg.omega_temperature if temperature is None else temperature
-        return transfer_weights(s_emb.detach(), s_emb_sources, self.cfg.eps, tau)
+        relative = (self.cfg.omega_distance if distance is None else distance) == "relative"
+        return transfer_weights(s_emb.detach(), s_emb_sources, self.cfg.eps, tau, relative)
 
     @torch.no_grad()
-    def omega(self, obs: Tensor, temperature: float | None = None) -> tuple[Tensor, Tensor]:
+    def omega(
+        self, obs: Tensor, temperature: float | None = None, distance: str | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Omega of raw observations whatever ``p`` is, and the distances it comes from.
 
         Args:
@@ -212,6 +219,7 @@ class TransferPolicy(nn.Module):
             temperature: Compute the distance weighting at this ``tau`` instead of the
                 run's ``omega_temperature`` (to see what another scale would weigh; the
                 ``performance`` ablation's weights do not depend on it).
+            distance: Likewise for ``omega_distance`` (``"absolute"`` or ``"relative"``).
 
         Returns:
             ``(omega [B, S], squared embedding distances ||s_emb - s_emb_i||^2 [B, S])``.
@@ -219,7 +227,7 @@ class TransferPolicy(nn.Module):
         embs, _, _ = self.source_outputs(obs, critic=False)
         s_emb = self.target.actor.embed(self.target.normalize(obs), self.bias)
         sq_dist = embedding_sq_distances(s_emb, embs).transpose(0, 1)
-        return self._omega(s_emb, embs, temperature), sq_dist
+        return self._omega(s_emb, embs, temperature, distance), sq_dist
 
     def mixed_outputs(
         self,

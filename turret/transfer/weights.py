@@ -2,7 +2,7 @@
 
 Pure functions of tensors:
 
-    omega_i   = softmax_i( 1 / (tau * (||s_emb - s_emb_i||^2 + eps)) )  transfer_weights
+    omega_i   = softmax_i( 1 / (tau * (d_i^2 + eps)) ),  d_i^2 = ||s_emb - s_emb_i||^2   transfer_weights
     z^j      <- p * z^j + (1 - p) * sum_i omega_i * z_i^j                lateral_mix
     p(t)      = p_start + (1 - p_start) * min(1, t / (ramp * T))          p_schedule
 
@@ -13,7 +13,10 @@ the reward scale (``performance_weights``).
 ``tau`` is 1 in the paper (the default). It is an opt-in extension: when the embeddings
 are far apart (``d^2`` of 100 or more, as in the demo) the logits ``1/d^2`` are all near 0
 and omega is uniform whatever the distances; a ``tau`` of the order of ``1/d^2`` restores
-the contrast. See docs/transfer.md.
+the contrast. ``relative=True`` (also opt-in) is the scale-free alternative: each
+``d_i^2`` is divided by its mean over the sources at the same state before inverting, so
+omega depends only on how the distances compare, not on the embedding scale. See
+docs/transfer.md.
 """
 
 from __future__ import annotations
@@ -25,7 +28,11 @@ from torch import Tensor
 
 
 def transfer_weights(
-    s_emb: Tensor, s_emb_sources: Tensor, eps: float = 1e-8, temperature: float = 1.0
+    s_emb: Tensor,
+    s_emb_sources: Tensor,
+    eps: float = 1e-8,
+    temperature: float = 1.0,
+    relative: bool = False,
 ) -> Tensor:
     """Per-state source weights from embedding distances.
 
@@ -34,12 +41,19 @@ def transfer_weights(
         s_emb_sources: Each source's embedding of the same states ``[S, B, D]``.
         eps: Keeps ``1 / d^2`` finite when a source's embedding equals the target's.
         temperature: ``tau`` (1 = the paper); smaller sharpens omega.
+        relative: Use ``d_i^2 / mean_k d_k^2`` (per state) in place of ``d_i^2``: omega
+            is then unchanged when all embeddings are scaled by a common factor. False is
+            the paper.
 
     Returns:
         ``omega [B, S]``: non-negative, sums to 1 over sources; the nearest source gets the
         largest weight.
     """
     sq_dist = embedding_sq_distances(s_emb, s_emb_sources)
+    if relative:
+        # A state where every source coincides with the target (mean 0) gets 0 / eps = 0
+        # for all sources, i.e. uniform weights, as the absolute form gives there.
+        sq_dist = sq_dist / sq_dist.mean(0, keepdim=True).clamp_min(eps)
     return torch.softmax(1.0 / (temperature * (sq_dist + eps)), dim=0).transpose(0, 1)
 
 
