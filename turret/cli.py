@@ -300,12 +300,13 @@ def omega_command(cfg: OmegaConfig) -> None:
     )
     out = cfg.out or Path(cfg.run) / "omega.png"
     labels = [f"source {i}: {n}" for i, n in enumerate(names)]
-    tau = "" if cfg.temperature is None else f" at tau {cfg.temperature:g}"
-    tau += "" if cfg.distance is None else f" ({cfg.distance} d^2)"
-    title = f"{Path(cfg.run).name}: omega{tau} over one episode, return {ret:.1f}"
+    # how the weights were recomputed, if not as the run trained: " at tau T (D d^2)"
+    reweighed = "" if cfg.temperature is None else f" at tau {cfg.temperature:g}"
+    reweighed += "" if cfg.distance is None else f" ({cfg.distance} d^2)"
+    title = f"{Path(cfg.run).name}: omega{reweighed} over one episode, return {ret:.1f}"
     plot_omega(omega, labels, out, title)
     means = ", ".join(f"{n} {m:.2f}" for n, m in zip(names, np.mean(omega, 0), strict=True))
-    print(f"{len(omega)} steps, return {ret:.1f}; mean omega{tau}: {means}")
+    print(f"{len(omega)} steps, return {ret:.1f}; mean omega{reweighed}: {means}")
     for i, name in enumerate(names):
         lo, mid, hi = np.percentile(sq_dist[:, i], [5, 50, 95])
         w_lo, w_hi = np.percentile(omega[:, i], [5, 95])

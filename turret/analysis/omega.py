@@ -41,6 +41,7 @@ def rollout_omega(
     """
     import turret
     from turret.experiments.checkpoint import load_policy
+    from turret.transfer.config import OMEGA_DISTANCES
     from turret.transfer.policy import TransferPolicy
 
     policy, meta = load_policy(run)
@@ -51,7 +52,7 @@ def rollout_omega(
         )
     if temperature is not None and not temperature > 0:
         raise ConfigError(f"--temperature must be positive, got {temperature}")
-    if distance not in (None, "absolute", "relative"):
+    if distance is not None and distance not in OMEGA_DISTANCES:
         raise ConfigError(f"--distance must be 'absolute' or 'relative', got {distance!r}")
     env = turret.make(meta["env"]["env_id"], obs_mode="graph", **meta["env"].get("env_kwargs", {}))
     obs, _ = env.reset(seed=seed)

@@ -8,6 +8,9 @@ from typing import Literal
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
 
+#: Values of ``TransferConfig.omega_distance`` (and ``turret omega --distance``).
+OMEGA_DISTANCES = ("absolute", "relative")
+
 
 @dataclasses.dataclass(frozen=True)
 class TransferConfig:
@@ -52,7 +55,7 @@ class TransferConfig:
             raise ConfigError(
                 f"weighting must be 'distance' or 'performance', got {self.weighting!r}"
             )
-        if self.omega_distance not in ("absolute", "relative"):
+        if self.omega_distance not in OMEGA_DISTANCES:
             raise ConfigError(
                 f"omega_distance must be 'absolute' (the paper) or 'relative', got "
                 f"{self.omega_distance!r}"

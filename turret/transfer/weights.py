@@ -2,7 +2,8 @@
 
 Pure functions of tensors:
 
-    omega_i   = softmax_i( 1 / (tau * (d_i^2 + eps)) ),  d_i^2 = ||s_emb - s_emb_i||^2   transfer_weights
+    d_i^2     = ||s_emb - s_emb_i||^2                                     embedding_sq_distances
+    omega_i   = softmax_i( 1 / (tau * (d_i^2 + eps)) )                   transfer_weights
     z^j      <- p * z^j + (1 - p) * sum_i omega_i * z_i^j                lateral_mix
     p(t)      = p_start + (1 - p_start) * min(1, t / (ramp * T))          p_schedule
 
