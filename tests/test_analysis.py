@@ -13,6 +13,7 @@ from turret.analysis.metrics import (
     on_grid,
     read_curve,
     summarize,
+    truncate,
 )
 from turret.analysis.plots import plot_learning_curves, plot_omega
 
@@ -32,6 +33,14 @@ def test_jumpstart_and_final_by_hand():
     assert jumpstart(STEPS, VALUES, fraction=0.0) == 0.0
     assert final_return(STEPS, VALUES, fraction=0.25) == pytest.approx(30.0)  # steps 30, 40
     assert np.isnan(final_return(np.array([]), np.array([])))
+
+
+def test_truncate_keeps_the_points_up_to_the_step():
+    s, v = truncate(STEPS, VALUES, 25)
+    assert s.tolist() == [0.0, 10.0, 20.0] and v.tolist() == [0.0, 10.0, 10.0]
+    assert truncate(STEPS, VALUES, 20)[0].tolist() == [0.0, 10.0, 20.0]  # the step itself stays
+    assert truncate(STEPS, VALUES, None)[1] is VALUES
+    assert len(truncate(STEPS, VALUES, -1)[0]) == 0
 
 
 def test_bootstrap_ci_contains_mean_and_shrinks_with_agreement():
@@ -74,6 +83,20 @@ def test_read_curve_skips_updates_without_episodes_and_summarize(tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_summarize_until_step_equals_the_shorter_run(tmp_path):
+    # a run cut at a step must score exactly like the same run had it stopped there
+    returns = [1.0, 4.0, 2.0, 8.0, 16.0, 32.0]
+    long_ = _write_run(tmp_path / "long", returns)
+    short = _write_run(tmp_path / "short", returns[:3])
+    cut, whole = summarize([long_], until_step=300), summarize([short])
+    for key in ("jumpstart_mean", "auc_mean", "final_mean", "steps"):
+        assert cut[key] == pytest.approx(whole[key])
+    # only the AUC moves with total_steps; the final return still reads the whole run
+    auc_only = summarize([long_], total_steps=300)
+    assert auc_only["auc_mean"] == pytest.approx(whole["auc_mean"])
+    assert auc_only["final_mean"] == 32.0 and cut["final_mean"] == 2.0
+
+
 def test_curves_command(tmp_path, capsys):
     from turret.cli import main
 
@@ -87,3 +110,20 @@ def test_curves_command(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["curves", "--group", "no-equals-sign"])
     assert "LABEL=RUN_DIR" in capsys.readouterr().err
+
+    # --until-step 250 keeps steps 100 and 200: jumpstart = the row at 100: 1 and 3;
+    # AUC (1+2)/2 = 1.5 and (3+4)/2 = 3.5; final = the row at 200: 2 and 4
+    short = _write_run(tmp_path / "short", [0.0])
+    png = tmp_path / "cut.png"
+    groups = ["--group", f"A={a},{b}", "--group", f"S={short}"]
+    main(["curves", *groups, "--until-step", "250", "--out", str(png)])
+    captured = capsys.readouterr()
+    assert "| A | 2 | 200 | 2.0 ± 1.0 | 2.5 ± 1.0 | 3.0 ± 1.0" in captured.out
+    assert png.is_file()
+    assert f"end before step 250, so their metrics cover fewer steps: {short} (100)" in (
+        captured.err
+    )
+    assert str(a) not in captured.err
+    with pytest.raises(SystemExit):
+        main(["curves", "--group", f"A={a}", "--until-step", "0"])
+    assert "--until-step must be positive" in capsys.readouterr().err

@@ -365,12 +365,16 @@ class CurvesConfig:
     title: str = ""
     """Figure title."""
     total_timesteps: int | None = None
-    """Compute the area under the curve up to this step (default: each run's end)."""
+    """Compute the area under the curve up to this step (default: each run's end); jumpstart
+    and final return still use each run's whole curve."""
+    until_step: int | None = None
+    """Cut every run at this step before plotting and computing all three metrics: compares
+    runs of different lengths (e.g. unfinished ones) at one budget."""
 
 
 def curves_command(cfg: CurvesConfig) -> None:
     """Plot learning curves of run groups and print jumpstart, AUC and final return."""
-    from turret.analysis.metrics import summarize
+    from turret.analysis.metrics import read_curve, summarize
     from turret.analysis.plots import plot_learning_curves
 
     groups = {}
@@ -384,11 +388,22 @@ def curves_command(cfg: CurvesConfig) -> None:
             raise ConfigError(f"no metrics.csv in {', '.join(missing)}")
     if not groups:
         raise ConfigError("pass at least one --group LABEL=RUN_DIR[,RUN_DIR...]")
-    png = plot_learning_curves(groups, cfg.out, cfg.title)
+    if cfg.until_step is not None:
+        if cfg.until_step <= 0:
+            raise ConfigError(f"--until-step must be positive, got {cfg.until_step}")
+        ends = {d: read_curve(d)[0].max(initial=0.0) for dirs in groups.values() for d in dirs}
+        short = [f"{d} ({end:,.0f})" for d, end in ends.items() if end < cfg.until_step]
+        if short:
+            print(
+                f"note: these runs end before step {cfg.until_step:,}, so their metrics cover "
+                f"fewer steps: {', '.join(short)}",
+                file=sys.stderr,
+            )
+    png = plot_learning_curves(groups, cfg.out, cfg.title, until_step=cfg.until_step)
     print("| method | runs | steps | jumpstart | AUC (mean return) | final return (95% CI) |")
     print("|---|---:|---:|---:|---:|---:|")
     for label, dirs in groups.items():
-        t = summarize(dirs, cfg.total_timesteps)
+        t = summarize(dirs, cfg.total_timesteps, cfg.until_step)
         print(
             f"| {label} | {t['runs']:.0f} | {t['steps']:,.0f} | "
             f"{t['jumpstart_mean']:.1f} ± {t['jumpstart_std']:.1f} | "

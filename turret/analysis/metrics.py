@@ -26,6 +26,17 @@ def read_curve(run_dir: str | Path, key: str = RETURN_KEY) -> tuple[np.ndarray, 
     return steps[keep], values[keep]
 
 
+def truncate(
+    steps: np.ndarray, values: np.ndarray, until_step: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The curve's points at or before ``until_step`` (all of it when ``None``): what the run
+    would have logged had it been trained for ``until_step`` steps."""
+    if until_step is None:
+        return steps, values
+    keep = steps <= until_step
+    return steps[keep], values[keep]
+
+
 def jumpstart(steps: np.ndarray, values: np.ndarray, fraction: float = 0.05) -> float:
     """Mean return over the first ``fraction`` of the run's steps (at least one point)."""
     if len(values) == 0:
@@ -85,9 +96,20 @@ def on_grid(curves: list[tuple[np.ndarray, np.ndarray]], grid: np.ndarray) -> np
     return out
 
 
-def summarize(run_dirs: list[str | Path], total_steps: float | None = None) -> dict[str, float]:
-    """Per-method summary over seeds: mean, std and 95% CI of jumpstart, AUC, final return."""
-    curves = [read_curve(d) for d in run_dirs]
+def summarize(
+    run_dirs: list[str | Path],
+    total_steps: float | None = None,
+    until_step: float | None = None,
+) -> dict[str, float]:
+    """Per-method summary over seeds: mean, std and 95% CI of jumpstart, AUC, final return.
+
+    Args:
+        run_dirs: The method's runs (one per seed).
+        total_steps: End of the AUC's span only (jumpstart and final use the whole curve).
+        until_step: Cut every curve here first (see :func:`truncate`), so that all three
+            metrics compare runs of different lengths at one budget.
+    """
+    curves = [truncate(*read_curve(d), until_step) for d in run_dirs]
     table: dict[str, float] = {"runs": float(len(curves))}
     for name, fn in (
         ("jumpstart", lambda s, v: jumpstart(s, v)),

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # files only; no display on servers
 import matplotlib.pyplot as plt
 import numpy as np
 
-from turret.analysis.metrics import on_grid, read_curve
+from turret.analysis.metrics import on_grid, read_curve, truncate
 
 
 def _save(fig: plt.Figure, out: str | Path) -> Path:
@@ -28,6 +28,7 @@ def plot_learning_curves(
     out: str | Path,
     title: str = "",
     points: int = 200,
+    until_step: float | None = None,
 ) -> Path:
     """One line per group (method): mean over its runs, shaded +- std, against env steps.
 
@@ -36,10 +37,11 @@ def plot_learning_curves(
         out: PNG path.
         title: Figure title.
         points: Resolution of the common step grid.
+        until_step: Plot each run only up to this step (default: to its end).
     """
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     for label, dirs in groups.items():
-        curves = [read_curve(d) for d in dirs]
+        curves = [truncate(*read_curve(d), until_step) for d in dirs]
         curves = [c for c in curves if len(c[0])]
         if not curves:
             continue
