@@ -54,9 +54,7 @@ def area_under_curve(
         return float("nan")
     if len(values) == 1:
         return float(values[0])
-    end = steps[-1] if total_steps is None else min(total_steps, steps[-1])
-    keep = steps <= end
-    s, v = steps[keep], values[keep]
+    s, v = truncate(steps, values, total_steps)
     area = float(np.sum((s[1:] - s[:-1]) * (v[1:] + v[:-1]) / 2.0))
     return area / float(s[-1] - s[0])
 
