@@ -123,8 +123,7 @@ class TransferCommand:
     env_kwargs: str = ""
     """Target env constructor arguments as a JSON object (see `turret train --help`)."""
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """A source policy: run directory of `turret train --method turret` or a zoo name
-    (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
+    """A source policy: run directory of `turret train --method turret` or a zoo name (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
     total_timesteps: int = 1_000_000
     """Environment steps to train the target for."""
     seed: int = 1
@@ -183,8 +182,7 @@ class EvalConfig:
     env: str | None = None
     """Evaluate on this env instead of the one the policy was trained on."""
     env_kwargs: str | None = None
-    """Env constructor arguments as a JSON object (default: those of training, unless --env
-    names another env)."""
+    """Env constructor arguments as a JSON object (default: those of training, unless --env names another env)."""
 
 
 def eval_command(cfg: EvalConfig) -> None:
@@ -281,9 +279,7 @@ class OmegaConfig:
     max_steps: int = 1000
     """Step cap of the episode."""
     temperature: float | None = None
-    """Weigh the sources at this omega temperature tau instead of the run's own
-    (--omega-temperature, 1 = the paper), to see what another scale would do; the
-    episode's actions stay the run's."""
+    """Weigh the sources at this omega temperature tau instead of the run's own (--omega-temperature, 1 = the paper); the episode's actions stay the run's."""
     distance: Literal["absolute", "relative"] | None = None
     """Weigh the sources with this --omega-distance instead of the run's own."""
 
@@ -365,11 +361,9 @@ class CurvesConfig:
     title: str = ""
     """Figure title."""
     total_timesteps: int | None = None
-    """Compute the area under the curve up to this step (default: each run's end); jumpstart
-    and final return still use each run's whole curve."""
+    """Compute the area under the curve up to this step (default: each run's end); jumpstart and final return still use each run's whole curve."""
     until_step: int | None = None
-    """Cut every run at this step before plotting and computing all three metrics: compares
-    runs of different lengths (e.g. unfinished ones) at one budget."""
+    """Cut every run at this step before plotting and computing all three metrics, to compare runs of different lengths (e.g. unfinished ones) at one budget."""
 
 
 def curves_command(cfg: CurvesConfig) -> None:

@@ -72,8 +72,7 @@ class RunConfig:
     env: str = "Hopper"
     """Env id: a robot name (Hopper, Centipede-8, ...), a registered gymnasium id or an MJCF path."""
     env_kwargs: str = ""
-    """Env constructor arguments as a JSON object, e.g. for your own MJCF robot
-    '{"healthy_z_range": [0.2, 1.0], "ctrl_cost_weight": 0.1}' (docs/robots.md)."""
+    """Env constructor arguments as a JSON object, e.g. '{"healthy_z_range": [0.2, 1.0], "ctrl_cost_weight": 0.1}' for your own MJCF robot (docs/robots.md)."""
     method: str = "ppo"
     """Training method (see ``turret.algos.policy.list_methods``)."""
     total_timesteps: int = 1_000_000
@@ -89,11 +88,9 @@ class RunConfig:
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always after the last)."""
     env_threads: int = 0
-    """Threads stepping the envs; 0 = measure 1 vs several at the start and keep the faster
-    (MuJoCo releases the GIL in mj_step, which pays for heavy robots). Never changes results."""
+    """Threads stepping the envs; 0 = measure 1 vs several at the start and keep the faster (MuJoCo releases the GIL in mj_step, which pays for heavy robots). Never changes results."""
     torch_threads: int = 1
-    """torch intra-op threads, and numpy's BLAS threads during training (1 is fastest for
-    small networks on few cores)."""
+    """torch intra-op threads, and numpy's BLAS threads during training (1 is fastest for small networks on few cores)."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
 

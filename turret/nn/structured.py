@@ -58,8 +58,7 @@ class StructuredConfig:
     heads: int = 4
     """Attention heads per GAT layer."""
     head_combine: Literal["mean", "concat"] = "concat"
-    """Combine GAT heads by concat (each head ``D / heads`` wide; GAT's hidden-layer form,
-    4x cheaper) or by mean (each head ``D`` wide). SPEC §3 allows either."""
+    """Combine GAT heads by concat (each head ``D / heads`` wide; GAT's hidden-layer form, 4x cheaper) or by mean (each head ``D`` wide). SPEC §3 allows either."""
     negative_slope: float = 0.2
     """LeakyReLU slope of the GAT attention scores."""
     readout_heads: int = 4
