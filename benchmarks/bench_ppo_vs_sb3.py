@@ -23,15 +23,24 @@ import time
 import torch
 
 
-def run_sb3(total: int, num_envs: int, seed: int, threads: int) -> float:
-    """Trains SB3 PPO; returns env steps per second."""
+def run_sb3(total: int, num_envs: int, seed: int, threads: int, env: str = "Hopper") -> float:
+    """Trains SB3 PPO on ``env``'s flat observation; returns env steps per second.
+
+    ``env``: ``"Hopper"`` is gymnasium's ``Hopper-v5``; any other name is
+    ``turret.make(env, obs_mode="flat")`` (the MLP baseline's observation).
+    """
     import gymnasium as gym
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+    import turret
+
+    def make():
+        return gym.make("Hopper-v5") if env == "Hopper" else turret.make(env, obs_mode="flat")
+
     torch.set_num_threads(threads)
     start = time.perf_counter()
-    venv = VecNormalize(DummyVecEnv([lambda: gym.make("Hopper-v5")] * num_envs), gamma=0.99)
+    venv = VecNormalize(DummyVecEnv([make] * num_envs), gamma=0.99)
     venv.seed(seed)
     model = PPO(
         "MlpPolicy",

@@ -4,8 +4,8 @@ Measures, for a Centipede-8-sized graph (23 nodes) and a Hopper-sized graph (4 n
 
 - forward+backward time per sample at PPO minibatch size (default 64) of one
   ``StructuredNet`` (the actor) and of the whole ``TurretPolicy`` (actor + critic, a
-  PPO-shaped loss), and rollout inference (``distribution`` + ``value``, no grad) at
-  ``num_envs``-sized batches;
+  PPO-shaped loss through ``evaluate_actions``), and rollout inference (``distribution``,
+  no grad: what a rollout step runs) at ``num_envs``-sized batches;
 - the FLOPs of those passes (``torch.utils.flop_counter``: matmuls only) and the achieved
   GFLOP/s next to this CPU's single-thread matmul rate;
 - the share of each part (F_in, P, F_read, F_out) in the forward+backward time;
@@ -30,7 +30,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from turret.algos.policy import EnvInfo
 from turret.envs.morphology import FEATURE_DIM, Morphology
 from turret.nn.mlp import MLP
-from turret.nn.structured import StructuredConfig, StructuredNet, graph_bias, make_turret_policy
+from turret.nn.structured import StructuredConfig, StructuredNet, make_turret_policy
 
 
 def best_time(fn: Callable[[], object], rounds: int, iters: int) -> float:
@@ -107,23 +107,22 @@ def bench_robot(name: str, nodes: int, args: argparse.Namespace, cfg: Structured
     info = EnvInfo(name, (m.num_nodes, FEATURE_DIM), A, m)
     policy = make_turret_policy(info, cfg)
     net: StructuredNet = policy.actor
-    bias = graph_bias(policy.adjacency)
+    bias = policy.graph  # the bound robot's mask and neighbour table, prepared once
     x = torch.randn(B, m.num_nodes, FEATURE_DIM)
     actions, grad_out = torch.randn(B, A), torch.randn(B, A)
 
     def net_fb():
         net(x, bias).backward(grad_out)
 
-    def policy_fb():
-        dist = policy.distribution(x)
-        loss = -dist.log_prob(actions).sum(-1).mean() + policy.value(x).pow(2).mean()
+    def policy_fb():  # as PPO calls it: one pass of actor and critic (and a shared G)
+        log_prob, _, value = policy.evaluate_actions(x, actions)
+        loss = -log_prob.mean() + value.pow(2).mean()
         policy.zero_grad(set_to_none=True)
         loss.backward()
 
-    def rollout(xr):
+    def rollout(xr):  # a rollout step samples actions; values come later, per minibatch
         with torch.no_grad():
             policy.distribution(xr).sample()
-            policy.value(xr)
 
     r = {"robot": name, "nodes": m.num_nodes, "actions": A, "batch": B}
     rounds, iters = args.rounds, args.iters
@@ -212,7 +211,7 @@ def report(r: dict, rates: dict[str, float]) -> str:
         if key.startswith("rollout_B"):
             E = int(key[len("rollout_B") : -2])
             lines.append(
-                f"  rollout inference (distribution+value, no grad), batch {E}: {v * 1e3:.2f} ms"
+                f"  rollout inference (distribution, no grad), batch {E}: {v * 1e3:.2f} ms"
             )
     if "profile" in r:
         lines.append(r["profile"])
@@ -233,6 +232,7 @@ def main() -> None:
     parser.add_argument("--robots", nargs="*", default=["Centipede-8:23", "Hopper:4"])
     parser.add_argument("--head-combine", choices=["concat", "mean"], default=None)
     parser.add_argument("--propagation", choices=["attention", "mean"], default=None)
+    parser.add_argument("--preset", choices=["lean", "paper"], default="lean")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -241,7 +241,7 @@ def main() -> None:
         for k, v in (("head_combine", args.head_combine), ("propagation", args.propagation))
         if v
     }
-    cfg = StructuredConfig(**overrides)
+    cfg = StructuredConfig(preset=args.preset, **overrides)
     rates = matmul_gflops(args.rounds)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); config: {cfg}")
     print(

@@ -1,99 +1,160 @@
-"""Training steps/s of ``turret`` next to MLP ``ppo``, and where the network's time goes.
+"""Training steps/s of every structured-network preset and option, MLP ``ppo`` and SB3's PPO.
 
-One run measures, for each robot (default Hopper and Centipede-8):
+The one-run benchmark of the speed issue. For each robot (default Hopper, Centipede-8 and
+Centipede-12) it measures, in one process and one after the other:
 
-1. Training speed. Each (method, env) trains for ``--updates`` PPO updates of 2048 steps
-   from scratch (16 envs, one torch thread, SPEC §5 settings) in a temporary run
-   directory. The table gives env steps/s over the whole run, the rollout and PPO-epoch
-   seconds per update, and the ``turret / ppo`` ratio. ``--transfer`` adds
-   ``turret-transfer`` from the zoo's Centipede-4 and Centipede-6 (while ``p < 1`` the
-   frozen sources run too).
-2. The structured network itself, from ``bench_structured_net.py``: forward+backward time
-   per sample at the PPO minibatch (64), its FLOP count and the achieved GFLOP/s, next
-   to this CPU's measured single-thread matmul rate (skip with ``--no-network``).
+1. Training speed. Each variant trains from scratch for ``--updates`` PPO updates of 2048
+   steps with the goal's settings: 4 envs, 10 epochs, minibatches of 64, one torch thread
+   (SPEC §5 otherwise). Variants: SB3's MLP PPO on the flat observation (the reference),
+   the project's MLP ``ppo``, the structured network's presets ``paper`` and ``lean``
+   (the default), each option of ``lean`` alone on top of ``paper``, ``lean`` with fewer
+   GAT layers, and ``lean`` with the PPO-side trade-offs (5 epochs; minibatch 256). The
+   table gives env steps/s over the whole run (env construction included, as for SB3),
+   rollout and PPO-epoch seconds per update, and the ratio to SB3.
+2. The networks themselves (skip with ``--no-network``): for ``paper`` and ``lean`` the
+   actor+critic forward+backward time of one PPO minibatch, its FLOPs per sample
+   (``torch.utils.flop_counter``, matmuls only), the achieved GFLOP/s next to this CPU's
+   single-thread matmul rate, and the share of ``F_in`` / ``P`` / ``F_read`` / ``F_out``
+   in one net's forward+backward: where the time goes.
 
-    python benchmarks/bench_train_speed.py [--updates 3] [--envs Hopper Centipede-8]
+    python benchmarks/bench_train_speed.py [--updates 2] [--envs Hopper Centipede-8]
 
-The machine is shared: pause other jobs, and compare numbers from one run only.
+The machine is shared: compare numbers from one run only, and say what else was running.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import platform
 import tempfile
 import time
 from pathlib import Path
 
 import torch
-from bench_structured_net import bench_robot, matmul_gflops, report  # same folder
+from bench_ppo_vs_sb3 import run_sb3  # same folder
+from bench_structured_net import bench_robot, matmul_gflops, report
 
 import turret
 from turret.algos.ppo import train
-from turret.experiments.config import RunConfig
+from turret.experiments.config import PPOConfig, RunConfig
+from turret.experiments.run_dir import library_versions
 from turret.nn.structured import StructuredConfig
-from turret.transfer.config import TransferConfig
 
-#: The shipped sources ``--transfer`` uses, as in ``turret demo``.
-TRANSFER_SOURCES = ("Centipede-4", "Centipede-6")
+NUM_ENVS = 4
+"""The goal's setting (the speed issue): 2048 steps per update over 4 envs."""
+
+#: ``name: (method, model config, PPO config)``; None model = the method's default.
+VARIANTS: dict[str, tuple[str, StructuredConfig | None, PPOConfig]] = {
+    "ppo (MLP)": ("ppo", None, PPOConfig()),
+    "turret paper": ("turret", StructuredConfig(preset="paper"), PPOConfig()),
+    "turret paper + shared_representation": (
+        "turret",
+        StructuredConfig(preset="paper", shared_representation=True),
+        PPOConfig(),
+    ),
+    "turret paper + readout_encoder_layers=1": (
+        "turret",
+        StructuredConfig(preset="paper", readout_encoder_layers=1),
+        PPOConfig(),
+    ),
+    "turret paper + readout_encoder_layers=0": (
+        "turret",
+        StructuredConfig(preset="paper", readout_encoder_layers=0),
+        PPOConfig(),
+    ),
+    "turret lean (default)": ("turret", StructuredConfig(), PPOConfig()),
+    "turret lean + num_layers=2": ("turret", StructuredConfig(num_layers=2), PPOConfig()),
+    "turret lean, PPO 5 epochs": ("turret", StructuredConfig(), PPOConfig(update_epochs=5)),
+    "turret lean, PPO minibatch 256": (
+        "turret",
+        StructuredConfig(),
+        PPOConfig(num_minibatches=8),
+    ),
+}
 
 
-def measure(env: str, method: str, updates: int) -> tuple[float, float, float]:
+def measure(env: str, method: str, model: StructuredConfig | None, ppo: PPOConfig, updates: int):
     """``(steps/s, rollout seconds per update, optimise seconds per update)``."""
-    model_cfg = TransferConfig(sources=TRANSFER_SOURCES) if method == "turret-transfer" else None
     with tempfile.TemporaryDirectory() as tmp:
         cfg = RunConfig(
-            env=env, method=method, total_timesteps=2048 * updates, seed=0, num_envs=16,
-            run_dir=Path(tmp) / "run", checkpoint_every=10_000,
+            env=env, method=method, total_timesteps=ppo.steps_per_update * updates, seed=0,
+            num_envs=NUM_ENVS, run_dir=Path(tmp) / "run", checkpoint_every=10_000,
+            torch_threads=1, ppo=ppo,
         )  # fmt: skip
         t0 = time.perf_counter()
-        rows = train(cfg, model_cfg).metrics
+        rows = train(cfg, model).metrics
         wall = time.perf_counter() - t0
     rollout = sum(r["time/rollout_s"] for r in rows) / len(rows)
     optimise = sum(r["time/optimize_s"] for r in rows) / len(rows)
-    return 2048 * updates / wall, rollout, optimise
+    return ppo.steps_per_update * updates / wall, rollout, optimise
 
 
-def training_table(envs: list[str], methods: list[str], updates: int) -> None:
-    print("| env | method | steps/s | rollout s/update | PPO epochs s/update | / ppo |")
+def training_table(envs: list[str], variants: list[str], updates: int) -> list[dict]:
+    print(f"\n## Training speed ({updates} updates x 2048 steps, {NUM_ENVS} envs, 1 thread)\n")
+    print("| env | variant | steps/s | rollout s/update | PPO epochs s/update | / SB3 |")
     print("|---|---|---:|---:|---:|---:|")
+    results = []
     for env in envs:
-        base = None
-        for method in methods:
-            sps, roll, opt = measure(env, method, updates)
-            base = sps if method == "ppo" else base
-            ratio = "" if method == "ppo" else f"{sps / base:.3f}"
+        sb3 = run_sb3(2048 * updates, NUM_ENVS, seed=0, threads=1, env=env)
+        print(f"| {env} | SB3 PPO (MLP) | {sb3:,.0f} | | | 1.000 |", flush=True)
+        results.append({"env": env, "variant": "SB3 PPO (MLP)", "steps_per_s": sb3})
+        for name in variants:
+            method, model, ppo = VARIANTS[name]
+            sps, roll, opt = measure(env, method, model, ppo, updates)
             print(
-                f"| {env} | {method} | {sps:,.0f} | {roll:.2f} | {opt:.2f} | {ratio} |", flush=True
+                f"| {env} | {name} | {sps:,.0f} | {roll:.2f} | {opt:.2f} | {sps / sb3:.3f} |",
+                flush=True,
             )
+            results.append(
+                {"env": env, "variant": name, "steps_per_s": sps, "rollout_s": roll,
+                 "optimize_s": opt, "ratio_to_sb3": sps / sb3}
+            )  # fmt: skip
+    return results
 
 
-def network_report(envs: list[str], batch: int) -> None:
+def network_report(envs: list[str], batch: int) -> dict:
     torch.set_num_threads(1)
-    torch.manual_seed(0)
     rates = matmul_gflops(rounds=5)
     print(
-        "\nsingle-thread matmul rate: "
+        "\n## The networks\n\nsingle-thread matmul rate: "
         + ", ".join(f"{k}: {v:.0f} GFLOP/s" for k, v in rates.items())
     )
-    args = argparse.Namespace(batch=batch, rollout_batch=[16], rounds=5, iters=10, profile=False)
+    args = argparse.Namespace(batch=batch, rollout_batch=[NUM_ENVS], rounds=5, iters=10)
+    args.profile = False
+    out = {"matmul_gflops": rates, "robots": []}
     for env in envs:
         nodes = turret.make(env, obs_mode="graph").unwrapped.morphology.num_nodes
-        print(report(bench_robot(env, nodes, args, StructuredConfig()), rates), flush=True)
+        for preset in ("paper", "lean"):
+            torch.manual_seed(0)
+            r = bench_robot(env, nodes, args, StructuredConfig(preset=preset))
+            print(f"\n### preset {preset}" + report(r, rates), flush=True)
+            out["robots"].append({"preset": preset, **r})
+    return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--updates", type=int, default=3, help="PPO updates per training run")
-    p.add_argument("--envs", nargs="+", default=["Hopper", "Centipede-8"])
-    p.add_argument("--transfer", action="store_true", help="also time turret-transfer")
+    p.add_argument("--updates", type=int, default=2, help="PPO updates per training run")
+    p.add_argument("--envs", nargs="+", default=["Hopper", "Centipede-8", "Centipede-12"])
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--no-network", action="store_true", help="skip the network measurements")
+    p.add_argument("--json", type=Path, default=None, help="also write every number here")
     args = p.parse_args()
     logging.disable(logging.INFO)
-    methods = ["ppo", "turret"] + (["turret-transfer"] if args.transfer else [])
-    training_table(args.envs, methods, args.updates)
+    versions = library_versions()
+    print(f"{platform.processor() or platform.machine()}; " + ", ".join(
+        f"{k} {v}" for k, v in versions.items()
+    ))  # fmt: skip
+    results = {
+        "libraries": versions,
+        "training": training_table(args.envs, args.variants, args.updates),
+    }
     if not args.no_network:
-        network_report(args.envs, batch=64)
+        results["networks"] = network_report(args.envs, batch=64)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1, default=float) + "\n")
 
 
 if __name__ == "__main__":

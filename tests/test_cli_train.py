@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import pytest
@@ -55,6 +56,11 @@ def test_train_writes_the_run_directory(finished_run):
     assert config["run"]["env"] == "Hopper" and config["run"]["ppo"]["steps_per_update"] == 256
     assert config["method"] == "ppo" and config["model"]["hidden_sizes"] == [64, 64]
     assert config["code_version"]["turret"] and "git_commit" in config["code_version"]
+    libraries = config["code_version"]["libraries"]
+    assert set(libraries) == {"mujoco", "gymnasium", "numpy", "torch"}
+    assert libraries["mujoco"] == metadata.version("mujoco")
+    model = json.loads((finished_run / "model.json").read_text())
+    assert model["code_version"]["libraries"] == libraries
     with open(finished_run / "metrics.csv") as f:
         table = list(csv.DictReader(f))
     assert [int(r["global_step"]) for r in table] == [256, 512, 768]

@@ -53,18 +53,21 @@ def permute_graph(x: torch.Tensor, adj: torch.Tensor, perm: torch.Tensor):
 
 CONFIGS = {
     "default": StructuredConfig(),
-    "mean_heads": StructuredConfig(head_combine="mean", heads=2),
+    "paper": StructuredConfig(preset="paper"),
+    "mean_heads": StructuredConfig(preset="paper", head_combine="mean", heads=2),
     "w/o_attention": StructuredConfig(propagation="mean"),
+    "paper_w/o_attention": StructuredConfig(preset="paper", propagation="mean"),
 }
 
 
-def test_config_defaults_follow_spec():
-    cfg = StructuredConfig()
+def test_paper_preset_follows_spec():
+    cfg = StructuredConfig(preset="paper")
     assert (cfg.hidden, cfg.num_layers, cfg.heads, cfg.readout_seeds) == (64, 3, 4, 4)
     assert cfg.s_emb_dim == 64
     assert cfg.out_hidden == (64, 64) and cfg.activation == "tanh" and cfg.log_std_init == 0.0
     assert cfg.propagation == "attention" and cfg.readout_mask
     assert cfg.readout_encoder_layers == 2 and cfg.readout_decoder_layers == 1
+    assert not cfg.shared_representation
     assert StructuredConfig.from_dict(dataclasses.asdict(cfg)) == cfg
     assert StructuredConfig.from_dict({"out_hidden": [32]}).out_hidden == (32,)
 

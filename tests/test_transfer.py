@@ -24,7 +24,9 @@ from turret.transfer.weights import (
     transfer_weights,
 )
 
-SMALL = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12, 10))
+SIZES = {"hidden": 16, "heads": 2, "readout_heads": 2, "s_emb_dim": 8, "out_hidden": (12, 10)}
+SMALL = StructuredConfig(preset="paper", **SIZES)  # own G per head: the paper's layout
+SMALL_LEAN = StructuredConfig(preset="lean", **SIZES)
 
 
 def _info(env_id: str) -> EnvInfo:
@@ -224,7 +226,7 @@ def test_sources_read_the_target_graph_with_their_own_normaliser(sources):
     obs = _obs()
     embs, _, _ = policy.source_outputs(obs)
     src = policy.sources[0]
-    by_hand = src.actor.embed(src.normalize(obs), policy.bias)
+    by_hand = src.actor.embed(src.normalize(obs), policy.graph)
     assert torch.equal(embs[0], by_hand)
     assert not torch.equal(src.normalize(obs), policy.target.normalize(obs))
 

@@ -200,14 +200,21 @@ def field_defaults(cls: type) -> dict[str, Any]:
     """JSON form of the default of every field of dataclass ``cls`` that has one.
 
     Unlike ``to_dict(cls())`` this needs no valid instance (``TransferConfig`` has no
-    default sources).
+    default sources). These defaults stand for keys that an *older* saved config lacks
+    (``RunDir.prepare``), so a class with a ``legacy_defaults()`` classmethod
+    (``StructuredConfig``, whose defaults changed with its presets) answers with those,
+    also where it is nested.
     """
+    if hasattr(cls, "legacy_defaults"):
+        return to_dict(cls.legacy_defaults())
     out = {}
     for f in dataclasses.fields(cls):
         if f.default is not dataclasses.MISSING:
             out[f.name] = to_dict(f.default)
         elif f.default_factory is not dataclasses.MISSING:
-            out[f.name] = to_dict(f.default_factory())
+            value = f.default_factory()
+            nested = dataclasses.is_dataclass(value) and hasattr(value, "legacy_defaults")
+            out[f.name] = field_defaults(type(value)) if nested else to_dict(value)
     return out
 
 
@@ -237,6 +244,8 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
     Raises:
         ConfigError: a key is not a field of ``cls``.
     """
+    if hasattr(cls, "upgrade_dict"):  # a config saved by an older version (StructuredConfig)
+        data = cls.upgrade_dict(data)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:

@@ -10,7 +10,9 @@ network has four parts, named as in the paper:
 
 ``G = F_read . P . F_in`` is the *representation model*: it maps any robot's graph to one
 ``s_emb`` in a space shared by all robots, which the transfer (SPEC §4) compares across
-source networks. The value network has the same structure and its own parameters; the
+source networks. The value network has the same structure and, in the ``paper`` preset,
+its own parameters; the project's default ``lean`` preset feeds the value head from the
+actor's ``G`` and puts ``F_read``'s PMA directly on ``P``'s output (``PRESETS``). The
 action std is a trainable state-independent vector.
 
 Deviations (SPEC §3): the readout masks padded rows out of attention (``readout_mask``;
@@ -36,15 +38,37 @@ from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.envs.morphology import Morphology
 from turret.errors import ConfigError
-from turret.nn.gat import Propagation, graph_bias
+from turret.nn.gat import (  # graph_bias: re-exported, part of the documented API
+    Graph,
+    NeighbourTable,
+    Propagation,
+    graph_bias,  # noqa: F401
+    prepare_graph,
+)
 from turret.nn.mlp import MLP, Activation, LateralFn
 from turret.nn.set_transformer import SetTransformerReadout
+
+#: Names of ``StructuredConfig.preset``.
+PRESET_NAMES = ("lean", "paper")
+
+#: What each preset sets; every other field keeps its own default in both. ``paper`` is
+#: SPEC §3's network exactly as it was before presets existed (the zoo's policies);
+#: ``lean`` is the project default, the measured trade-off of docs/structured_policy.md:
+#: one ``G`` for actor and critic and ``F_read``'s PMA straight on ``P``'s output.
+PRESETS: dict[str, dict[str, object]] = {
+    "lean": {"shared_representation": True, "readout_encoder_layers": 0},
+    "paper": {"shared_representation": False, "readout_encoder_layers": 2},
+}
 
 
 @dataclasses.dataclass(frozen=True)
 class StructuredConfig:
-    """Sizes and choices of the structured network (defaults: SPEC §3)."""
+    """Sizes and choices of the structured network (``preset`` fills the fields left unset)."""
 
+    preset: Literal["lean", "paper"] = "lean"
+    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; ~3.5x faster) or paper (SPEC §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
+    shared_representation: bool | None = None
+    """One G feeding both the actor's F_out and the value head (default: from preset; lean True, paper False)."""
     hidden: int = 64
     """Node width ``D``: output of ``F_in``, of every layer of ``P``, and of ``F_read``."""
     in_hidden: tuple[int, ...] = ()
@@ -63,8 +87,8 @@ class StructuredConfig:
     """LeakyReLU slope of the GAT attention scores."""
     readout_heads: int = 4
     """Attention heads of every Set Transformer block in ``F_read``."""
-    readout_encoder_layers: int = 2
-    """SABs in ``F_read``'s encoder."""
+    readout_encoder_layers: int | None = None
+    """SABs in F_read's encoder; 0 puts the PMA directly on P's output (default: from preset; lean 0, paper 2)."""
     readout_seeds: int = 4
     """PMA seeds ``k``; ``s_emb`` is the mean over the ``k`` decoder outputs."""
     readout_decoder_layers: int = 1
@@ -83,6 +107,16 @@ class StructuredConfig:
     """Initial value of the trainable log-std vector."""
 
     def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ConfigError(
+                f"unknown preset {self.preset!r}; choose one of {', '.join(PRESET_NAMES)} "
+                "(--model.preset)"
+            )
+        # Fields left at None take the preset's value; the stored config is always concrete,
+        # so config.json and checkpoints say exactly which network was built.
+        for name, value in PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         if self.propagation not in ("attention", "mean"):
             raise ConfigError(
                 f"propagation must be 'attention' or 'mean', got {self.propagation!r}"
@@ -100,11 +134,32 @@ class StructuredConfig:
             )
         if min(self.num_layers, self.heads, self.readout_seeds, self.hidden, self.s_emb_dim) < 1:
             raise ConfigError("num_layers, heads, readout_seeds, hidden and s_emb_dim must be >= 1")
+        if min(self.readout_encoder_layers, self.readout_decoder_layers) < 0:
+            raise ConfigError("readout_encoder_layers and readout_decoder_layers must be >= 0")
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides: object) -> StructuredConfig:
+        """The ``name`` preset with ``overrides`` applied (``--model.preset NAME --model.X``)."""
+        return cls(preset=name, **overrides)
+
+    @classmethod
+    def legacy_defaults(cls) -> dict:
+        """What a config written before presets existed stands for: ``paper`` in full.
+
+        Every earlier run, checkpoint and zoo entry was SPEC §3's network; a key it lacks
+        (``preset``, ``shared_representation``) means the paper's value, not today's default.
+        """
+        return dataclasses.asdict(cls(preset="paper"))
+
+    @classmethod
+    def upgrade_dict(cls, d: dict) -> dict:
+        """A saved config in today's form: one written before presets gets ``legacy_defaults``."""
+        return {**cls.legacy_defaults(), **d} if "preset" not in d else dict(d)
 
     @classmethod
     def from_dict(cls, d: dict) -> StructuredConfig:
-        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples)."""
-        d = dict(d)
+        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples); see ``upgrade_dict``."""
+        d = cls.upgrade_dict(d)
         for key in ("in_hidden", "out_hidden"):
             if key in d:
                 d[key] = tuple(d[key])
@@ -125,7 +180,8 @@ class RepresentationModel(nn.Module):
 
     Shapes:
         - input: normalised ``x [B, N, F]``, ``adjacency`` bool ``[N, N]`` / ``[B, N, N]``
-          or a precomputed ``graph_bias``, ``node_mask [N]`` / ``[B, N]`` or None
+          or a precomputed ``graph_bias`` or ``prepare_graph``, ``node_mask [N]`` /
+          ``[B, N]`` or None
         - output: ``s_emb [B, s_emb_dim]``
     """
 
@@ -155,16 +211,18 @@ class RepresentationModel(nn.Module):
         )
 
     def node_embeddings(
-        self, x: Tensor, adjacency: Tensor, node_mask: Tensor | None = None
+        self, x: Tensor, adjacency: Tensor | Graph, node_mask: Tensor | None = None
     ) -> Tensor:
         """``H = P(F_in(x))``: ``[B, N, D]`` final node representations."""
         if x.shape[-1] != self.feature_dim:
             raise ValueError(
                 f"node features have width {x.shape[-1]}, the network expects {self.feature_dim}"
             )
-        return self.P(self.F_in(x), graph_bias(adjacency, node_mask))
+        return self.P(self.F_in(x), prepare_graph(adjacency, node_mask))
 
-    def forward(self, x: Tensor, adjacency: Tensor, node_mask: Tensor | None = None) -> Tensor:
+    def forward(
+        self, x: Tensor, adjacency: Tensor | Graph, node_mask: Tensor | None = None
+    ) -> Tensor:
         """``s_emb [B, s_emb_dim]``."""
         return self.F_read(self.node_embeddings(x, adjacency, node_mask), node_mask)
 
@@ -188,15 +246,26 @@ class StructuredNet(nn.Module):
         out_channels: ``A`` for the actor, ``1`` for the critic.
         cfg: Network config.
         output_gain: Orthogonal-init gain of the head's output layer (0.01 actor, 1 critic).
+        shared_G: Another net's ``G`` to read through instead of an own one
+            (``shared_representation``): it is used, not owned, so its parameters appear
+            once, under the owner, in ``parameters()`` and ``state_dict()``.
 
     Shapes: normalised ``x [B, N, F]`` -> ``[B, out_channels]``.
     """
 
     def __init__(
-        self, feature_dim: int, out_channels: int, cfg: StructuredConfig, output_gain: float
+        self,
+        feature_dim: int,
+        out_channels: int,
+        cfg: StructuredConfig,
+        output_gain: float,
+        shared_G: RepresentationModel | None = None,
     ):
         super().__init__()
-        self.G = RepresentationModel(feature_dim, cfg)
+        if shared_G is None:
+            self.G = RepresentationModel(feature_dim, cfg)
+        else:  # a plain attribute, not a submodule (see Args)
+            object.__setattr__(self, "G", shared_G)
         self.F_out = MLP(
             cfg.s_emb_dim, cfg.out_hidden, out_channels, cfg.activation, output_gain=output_gain
         )
@@ -247,7 +316,9 @@ class TurretPolicy(nn.Module):
     Attributes:
         obs_normalizer: ``RunningNorm((F,))``, per feature slot, shared over nodes.
         actor: ``StructuredNet`` with ``out_channels = A`` (``actor.G``, ``actor.F_out``).
-        critic: ``StructuredNet`` with ``out_channels = 1`` (its own ``G``).
+        critic: ``StructuredNet`` with ``out_channels = 1``: its own ``G``, or with
+            ``cfg.shared_representation`` the actor's (``critic.G is actor.G``; its
+            parameters are saved once, as ``actor.G.*``).
         log_std: ``[A]`` trainable log standard deviation.
         adjacency: Bool ``[N, N]`` buffer of the bound robot (not saved in state_dict).
     """
@@ -259,13 +330,28 @@ class TurretPolicy(nn.Module):
         self.morphology = morphology
         self.obs_normalizer = RunningNorm((F_dim,))
         self.actor = StructuredNet(F_dim, action_dim, cfg, output_gain=0.01)
-        self.critic = StructuredNet(F_dim, 1, cfg, output_gain=1.0)
+        shared = self.actor.G if cfg.shared_representation else None
+        self.critic = StructuredNet(F_dim, 1, cfg, output_gain=1.0, shared_G=shared)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.log_std_init)))
         adjacency = adjacency_tensor(morphology)
         self.register_buffer("adjacency", adjacency, persistent=False)
-        self.register_buffer("_bias", graph_bias(adjacency), persistent=False)
+        # The bound robot's graph, prepared once (buffers, so that .to(device) moves it).
+        graph = prepare_graph(adjacency)
+        self.register_buffer("_bias", graph.bias, persistent=False)
+        self.register_buffer("_nb_index", graph.table.index, persistent=False)
+        self.register_buffer("_nb_bias", graph.table.bias, persistent=False)
 
-    def _graph(self, x: Tensor, adjacency: Tensor | None, node_mask: Tensor | None) -> Tensor:
+    @property
+    def shared_representation(self) -> bool:
+        """True when actor and critic read one ``G`` (``critic.G is actor.G``)."""
+        return self.critic.G is self.actor.G
+
+    @property
+    def graph(self) -> Graph:
+        """The bound robot's prepared graph (``prepare_graph(self.adjacency)``)."""
+        return Graph(self._bias, NeighbourTable(self._nb_index, self._nb_bias))
+
+    def _graph(self, x: Tensor, adjacency: Tensor | None, node_mask: Tensor | None) -> Graph:
         """The ``P`` mask for a call: the cached one for the bound robot, else computed."""
         if adjacency is None:
             if x.shape[-2] != self.adjacency.shape[0]:
@@ -275,9 +361,9 @@ class TurretPolicy(nn.Module):
                     "robot pass adjacency=adjacency_tensor(its_morphology)."
                 )
             if node_mask is None:
-                return self._bias
+                return self.graph
             adjacency = self.adjacency
-        return graph_bias(adjacency, node_mask)
+        return prepare_graph(adjacency, node_mask)
 
     def normalize(self, obs: Tensor) -> Tensor:
         """Raw ``[B, N, F]`` -> normalised with this policy's own statistics."""
@@ -322,11 +408,11 @@ class TurretPolicy(nn.Module):
         ``value(obs)`` on the bound robot.
         """
         x = self.normalize(obs)
-        graph = self._graph(x, None, None)
-        mean = self.actor(x, graph)
-        log_std = self.log_std
-        log_prob, entropy = gaussian_log_prob_entropy(mean, log_std, actions)
-        return log_prob, entropy, self.critic(x, graph).squeeze(-1)
+        s_emb = self.actor.embed(x, self.graph)
+        mean = self.actor.head(s_emb)
+        s_val = s_emb if self.shared_representation else self.critic.embed(x, self.graph)
+        log_prob, entropy = gaussian_log_prob_entropy(mean, self.log_std, actions)
+        return log_prob, entropy, self.critic.head(s_val).squeeze(-1)
 
     def actor_outputs(
         self,
@@ -346,8 +432,16 @@ class TurretPolicy(nn.Module):
         adjacency: Tensor | None = None,
         node_mask: Tensor | None = None,
         lateral: LateralFn | None = None,
+        actor_s_emb: Tensor | None = None,
     ) -> NetOutput:
-        """Critic pass on normalised obs: ``(value [B, 1], critic s_emb, pre-activations)``."""
+        """Critic pass on normalised obs: ``(value [B, 1], critic s_emb, pre-activations)``.
+
+        With a shared representation the critic's ``s_emb`` is the actor's: pass the
+        actor's ``actor_s_emb`` of the same observations to skip computing it again.
+        """
+        if actor_s_emb is not None and self.shared_representation:
+            out, hidden = self.critic.F_out.forward_with_hidden(actor_s_emb, lateral)
+            return NetOutput(out, actor_s_emb, hidden)
         return self.critic.run(
             obs_norm, self._graph(obs_norm, adjacency, node_mask), node_mask, lateral
         )

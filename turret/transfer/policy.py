@@ -15,7 +15,9 @@ rises linearly from ``p_start`` to 1 over the first ``p_ramp_fraction`` of train
 Choices the paper leaves open: ``omega`` is a measurement, so it is detached (the target's
 ``G`` is not trained through the weights); the value head mixes with the same ``omega`` as
 the policy (one weight per state, the quantity ``turret omega`` plots), using each source's
-own critic pre-activations. The sources' outputs for a rollout batch are computed once and
+own critic pre-activations (for a source with a shared representation, its value head
+reads the ``s_emb_i`` of its one ``G``). Sources and target may be of either preset
+(``lean`` / ``paper``): only the head widths must match. The sources' outputs for a rollout batch are computed once and
 cached for the PPO epochs (``rollout_aux``): they are fixed functions of the observation.
 
 Ablations: ``weighting="performance"`` (paper's *w/o distance*) replaces omega with a
@@ -34,7 +36,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal
 
 from turret.algos.ppo_math import gaussian_log_prob_entropy
-from turret.nn.structured import TurretPolicy, adjacency_tensor, graph_bias
+from turret.nn.structured import TurretPolicy
 from turret.transfer.config import TransferConfig
 from turret.transfer.weights import (
     embedding_sq_distances,
@@ -83,8 +85,6 @@ class TransferPolicy(nn.Module):
         self.env_id = env_id
         self.env_kwargs = dict(env_kwargs or {})
         self.obs_normalizer = target.obs_normalizer
-        bias = graph_bias(adjacency_tensor(target.morphology))
-        self.register_buffer("bias", bias, persistent=False)
         # Saved so that a resumed run continues exactly (p and the ablation's weights).
         self.register_buffer("p", torch.tensor(float(cfg.p_start)))
         self.register_buffer("perf_omega", torch.full((len(sources),), 1.0 / len(sources)))
@@ -121,6 +121,11 @@ class TransferPolicy(nn.Module):
                 ", ".join(self.changed_sources),
             )
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    @property
+    def graph(self):
+        """The target robot's prepared graph, read by the target and by every source."""
+        return self.target.graph
 
     # ------------------------------------------------------------------ schedule
     @property
@@ -165,11 +170,11 @@ class TransferPolicy(nn.Module):
         embs, actor_z, critic_z = [], [], []
         for src in self.sources:
             x = src.normalize(obs)
-            a = src.actor.run(x, self.bias)
+            a = src.actor.run(x, self.graph)
             embs.append(a.s_emb)
             actor_z.append(a.hidden)
-            if critic:
-                s_val = src.critic.embed(x, self.bias)
+            if critic:  # a source with one shared G reads its value head from a.s_emb
+                s_val = a.s_emb if src.shared_representation else src.critic.embed(x, self.graph)
                 critic_z.append(src.critic.hidden_preactivations(s_val))
         stack = lambda zs: [torch.stack(layer) for layer in zip(*zs, strict=True)]  # noqa: E731
         return torch.stack(embs), stack(actor_z), stack(critic_z)
@@ -225,7 +230,7 @@ class TransferPolicy(nn.Module):
             ``(omega [B, S], squared embedding distances ||s_emb - s_emb_i||^2 [B, S])``.
         """
         embs, _, _ = self.source_outputs(obs, critic=False)
-        s_emb = self.target.actor.embed(self.target.normalize(obs), self.bias)
+        s_emb = self.target.actor.embed(self.target.normalize(obs), self.graph)
         sq_dist = embedding_sq_distances(s_emb, embs).transpose(0, 1)
         return self._omega(s_emb, embs, temperature, distance), sq_dist
 
@@ -249,12 +254,13 @@ class TransferPolicy(nn.Module):
         else:
             embs, actor_z, critic_z = self._unpack_aux(aux)
         x = self.target.normalize(obs)
-        s_emb = self.target.actor.embed(x, self.bias)
+        s_emb = self.target.actor.embed(x, self.graph)
         omega = self._omega(s_emb, embs) if omega is None else omega
         mean = self.target.actor.head(s_emb, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
         if not critic:
             return mean, None, omega
-        s_val = self.target.critic.embed(x, self.bias)
+        shared = self.target.shared_representation
+        s_val = s_emb if shared else self.target.critic.embed(x, self.graph)
         value = self.target.critic.head(s_val, lambda j, z: lateral_mix(z, critic_z[j], omega, p))
         return mean, value.squeeze(-1), omega
 
