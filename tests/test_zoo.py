@@ -11,7 +11,7 @@ import torch
 import turret
 from turret.analysis.metrics import final_return, read_curve
 from turret.experiments.checkpoint import load_policy
-from turret.experiments.zoo import ZOO_DIR, export_run, list_zoo
+from turret.experiments.zoo import ZOO_DIR, export_run, list_zoo, network_preset
 from turret.nn.structured import TurretPolicy
 
 ENTRIES = list_zoo()
@@ -26,6 +26,9 @@ def test_zoo_entry_loads_and_matches_its_record(entry):
     path = ZOO_DIR / entry["name"]
     policy, meta = load_policy(path)
     assert isinstance(policy, TurretPolicy) and meta["method"] == "turret"
+    # trained before presets existed, i.e. with SPEC §3's network; the command says so
+    assert entry["preset"] == network_preset(meta) == policy.cfg.preset == "paper"
+    assert entry["command"].endswith("--model.preset paper")
     assert meta["env"]["env_id"] == entry["env"] and meta["global_step"] == entry["steps"]
     with (path / "metrics.csv").open() as f:
         logged = [int(row["global_step"]) for row in csv.DictReader(f)]
@@ -56,3 +59,9 @@ def test_export_run_round_trip(tmp_path, monkeypatch):
         and record["final_return"] == ENTRIES[0]["final_return"]
     )
     assert zoo.list_zoo()[0]["name"] == "copy"
+    assert record["preset"] == "paper"  # its model.json predates presets
+    meta = json.loads((run / "model.json").read_text())
+    meta["model_config"]["preset"] = "lean"
+    (run / "model.json").write_text(json.dumps(meta))
+    record = json.loads((export_run(run, "lean") / "zoo.json").read_text())
+    assert record["preset"] == "lean" and record["command"].endswith("--model.preset lean")

@@ -257,11 +257,13 @@ def zoo_command(cfg: ZooConfig) -> None:
     if not entries:
         print("the zoo is empty")
         return
-    print(f"{'name':<14} {'env':<14} {'method':<8} {'steps':>9} {'final return':>12}")
+    print(
+        f"{'name':<14} {'env':<14} {'method':<8} {'preset':<7} {'steps':>9} {'final return':>12}"
+    )
     for e in entries:
         print(
-            f"{e['name']:<14} {e['env']:<14} {e['method']:<8} {e['steps']:>9,} "
-            f"{e['final_return']:>12.1f}"
+            f"{e['name']:<14} {e['env']:<14} {e['method']:<8} {e.get('preset') or '-':<7} "
+            f"{e['steps']:>9,} {e['final_return']:>12.1f}"
         )
     print("use one as a source: turret transfer --env TARGET --source NAME ...")
 

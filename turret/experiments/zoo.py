@@ -37,6 +37,19 @@ def list_zoo() -> list[dict[str, Any]]:
     ]
 
 
+def network_preset(meta: dict[str, Any]) -> str | None:
+    """The structured-network preset a policy was trained with (None: not a structured one).
+
+    A checkpoint written before presets existed has no ``preset`` key and was ``paper``.
+    """
+    model = meta.get("model_config") or {}
+    if meta.get("method") == "turret-transfer":
+        model = model.get("target") or {}
+    if meta.get("method") not in ("turret", "turret-transfer"):
+        return None
+    return model.get("preset", "paper")
+
+
 def export_run(run_dir: str | Path, name: str) -> Path:
     """Copies a run's policy and learning curve into the zoo as ``name``."""
     run_dir = Path(run_dir)
@@ -64,17 +77,19 @@ def export_run(run_dir: str | Path, name: str) -> Path:
         )
     steps, returns = read_curve(dest)
     run = config.get("run", config)
+    preset = network_preset(meta)
     entry = {
         "name": name,
         "env": meta["env"]["env_id"],
         "method": meta["method"],
+        "preset": preset,
         "steps": int(model_step if model_step is not None else (steps[-1] if len(steps) else 0)),
         "planned_steps": int(run.get("total_timesteps", 0)),
         "final_return": round(final_return(steps, returns), 1),
         "command": (
             f"turret train --env {run.get('env')} --method {run.get('method')} "
             f"--total-timesteps {run.get('total_timesteps')} --seed {run.get('seed')} "
-            f"--num-envs {run.get('num_envs')}"
+            f"--num-envs {run.get('num_envs')}" + (f" --model.preset {preset}" if preset else "")
         ),
         "code_version": meta.get("code_version"),
     }

@@ -4,10 +4,9 @@
 Networks", in the form used by TURRET (paper eq. for ``alpha_vu^{k+1}``, SPEC §3), computed
 over a padded neighbour table: a robot graph has at most a few dozen nodes and every node
 a handful of neighbours (at most 5 in every shipped robot), so the scores and their softmax
-live in a small ``[B, N, D, H]`` tensor (``D`` = largest neighbourhood), laid out node-major
-so that no head transpose is needed, and the weighted sum runs over each node's gathered
-senders. On a CPU this beats scatter-based message passing, fully dense masked attention
-and the head-major dense-alpha form (see ``docs/structured_policy.md``). It
+live in a small ``[B, H, N, D]`` tensor (``D`` = largest neighbourhood) and only the final
+weighted sum uses a dense ``[B, H, N, N]`` matmul. On a CPU this beats both scatter-based
+message passing and fully dense masked attention (see ``docs/structured_policy.md``). It
 follows torch_geometric's ``GATConv`` conventions (argument names, parameter names
 ``lin``/``att_src``/``att_dst``/``bias``, glorot init) and matches it numerically
 (``tests/test_nn_gat.py``). Subscript ``_i``/``v`` is the target
@@ -40,9 +39,9 @@ EXP_FLOOR = -80.0
 float, so nothing downstream meets denormals (see ``softmax``)."""
 
 
-def softmax(x: Tensor, bias: Tensor | None = None, dim: int = -1) -> Tensor:
-    """Masked softmax over ``dim``: ``softmax(x + bias)`` with exact zeros where ``bias``
-    is ``-inf``.
+def softmax(x: Tensor, bias: Tensor | None = None) -> Tensor:
+    """Masked softmax over the last dim: ``softmax(x + bias)`` with exact zeros where
+    ``bias`` is ``-inf``.
 
     Same values as ``torch.softmax(x + bias, -1)`` to float rounding, computed so that the
     CPU never leaves its fast paths. Measured on this project's CPU build (one thread,
@@ -54,18 +53,17 @@ def softmax(x: Tensor, bias: Tensor | None = None, dim: int = -1) -> Tensor:
     multiply, not by ``exp(-inf)``. ``torch.softmax`` has the same slow paths.
 
     Args:
-        x: Scores ``[..., N, ...]``.
+        x: Scores ``[..., N]``.
         bias: Additive mask broadcastable to ``x`` (``0`` keep, ``-inf`` drop), or None.
             Every row must keep at least one entry (self loops guarantee it in ``P``).
-        dim: The dimension normalised over.
     """
     if bias is not None:
         x = x + bias
-    z = x - x.detach().amax(dim, keepdim=True)
+    z = x - x.detach().amax(-1, keepdim=True)
     e = z.clamp_min(EXP_FLOOR).exp()
     if bias is not None:
         e = e * (bias != -math.inf).to(e.dtype)
-    return e / e.sum(dim, keepdim=True)
+    return e / e.sum(-1, keepdim=True)
 
 
 def attention_bias(adj: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -170,10 +168,8 @@ class DenseGATConv(nn.Module):
     No nonlinearity is applied here (as in PyG); ``P`` applies ELU after each layer.
     All heads come from one matmul: ``a_src^h W^h`` and ``a_dst^h W^h`` are folded into
     the projection, so ``x`` is read once for features and both attention scores. Scores
-    and softmax are computed only over each node's neighbours (``NeighbourTable``); with
-    concatenated heads the messages of those neighbours are gathered and summed with their
-    weights, with averaged heads the weights are scattered into a dense ``alpha`` for one
-    batched matmul.
+    and softmax are computed only over each node's neighbours (``NeighbourTable``), then
+    scattered into a dense ``alpha`` for one batched matmul with the messages.
 
     Args:
         in_channels: Width of the input node features.
@@ -238,52 +234,32 @@ class DenseGATConv(nn.Module):
         w_heads = w.view(H, C, self.in_channels)
         w_src = torch.einsum("hc,hci->hi", self.att_src[0], w_heads)  # [H, in]
         w_dst = torch.einsum("hc,hci->hi", self.att_dst[0], w_heads)
-        # Node-major layout [B, N, ...]: heads stay in the last dims, so (with concat heads)
-        # there is no head transpose, nor its copy and backward, anywhere in the layer.
         proj = F.linear(x, torch.cat([w, w_src, w_dst], 0))  # [B, N, H*C + 2H]
+        x_j, a_src, a_dst = proj.split([H * C, H, H], dim=-1)
+        x_j = x_j.view(B, N, H, C).transpose(1, 2)  # [B, H, N, C]
+        a_src = a_src.transpose(1, 2)  # [B, H, N]: score of u as a source
+        a_dst = a_dst.transpose(1, 2)  # [B, H, N]: score of v as a target
         if isinstance(adj, Graph):
             adj = adj.table
         index, bias = adj if isinstance(adj, NeighbourTable) else neighbour_table(adj)
         D = index.shape[-1]
-        x_j, a_src, a_dst = proj.split([H * C, H, H], dim=-1)  # [B, N, *]
-        one_graph = index.dim() == 2  # one graph for the whole batch
-
-        def senders(t: Tensor) -> Tensor:  # [B, N, W] -> each node's D senders' [B, N, D, W]
-            if one_graph:
-                return t.index_select(1, index.reshape(-1)).view(B, N, D, t.shape[-1])
-            flat = index.reshape(B, N * D, 1).expand(B, N * D, t.shape[-1])
-            return t.gather(1, flat).view(B, N, D, t.shape[-1])
-
-        e = F.leaky_relu(a_dst.unsqueeze(2) + senders(a_src), self.negative_slope)  # [B,N,D,H]
-        alpha_nb = softmax(e, bias.unsqueeze(-1), dim=-2)  # over each node's D senders
-        dense = None
-        if self.concat:
-            # out[b, v, h] = sum_d alpha[b, v, d, h] * x_u[b, index[v, d], h] (padding carries
-            # weight exactly 0); broadcast-and-sum over the gathered senders beats both
-            # [H, D] x [D, C] batched matmuls and the dense [N, N] product at C = D / H.
-            x_nb = senders(x_j).view(B, N, D, H, C)
-            out = (alpha_nb.unsqueeze(-1) * x_nb).sum(2).reshape(B, N, H * C)
+        if index.dim() == 2:  # one graph for the whole batch
+            a_src_nb = a_src[..., index]  # [B, H, N, D]: score of each sender of v
+            scatter_index = index.expand(B, H, N, D)
         else:
-            # Mean heads are H x wider: the gathered senders would be too, so scatter the
-            # weights into a dense alpha and take one [N, N] x [N, C] product per head.
-            dense = self._dense_alpha(alpha_nb, index)  # [B, H, N, N]
-            out = torch.matmul(dense, x_j.view(B, N, H, C).transpose(1, 2)).mean(1)
-        if self.bias is not None:
-            out = out + self.bias
-        if not return_attention_weights:
-            return out
-        return out, self._dense_alpha(alpha_nb, index) if dense is None else dense
-
-    @staticmethod
-    def _dense_alpha(alpha_nb: Tensor, index: Tensor) -> Tensor:
-        """Neighbour-table weights ``[B, N, D, H]`` -> dense ``alpha [B, H, N(v), N(u)]``."""
-        B, N, D, H = alpha_nb.shape
-        full = (index.expand(B, N, D) if index.dim() == 2 else index).unsqueeze(1)
+            scatter_index = index.unsqueeze(1).expand(B, H, N, D)
+            a_src_nb = a_src.unsqueeze(-2).expand(B, H, N, N).gather(-1, scatter_index)
+            bias = bias.unsqueeze(1)
+        e = F.leaky_relu(a_dst.unsqueeze(-1) + a_src_nb, self.negative_slope)
+        alpha_nb = softmax(e, bias)  # [B, H, N(v), D]
         # scatter_add, not scatter: padding repeats indices with weight 0 and must not
         # overwrite a real neighbour's weight.
-        return alpha_nb.new_zeros(B, H, N, N).scatter_add(
-            -1, full.expand(B, H, N, D), alpha_nb.permute(0, 3, 1, 2)
-        )
+        alpha = x_j.new_zeros(B, H, N, N).scatter_add(-1, scatter_index, alpha_nb)
+        out = torch.matmul(alpha, x_j)  # [B, H, N, C]
+        out = out.transpose(1, 2).reshape(B, N, H * C) if self.concat else out.mean(1)
+        if self.bias is not None:
+            out = out + self.bias
+        return (out, alpha) if return_attention_weights else out
 
     def __repr__(self) -> str:
         return (
