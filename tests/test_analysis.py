@@ -118,7 +118,11 @@ def test_curves_command(tmp_path, capsys):
     groups = ["--group", f"A={a},{b}", "--group", f"S={short}"]
     main(["curves", *groups, "--until-step", "250", "--out", str(png)])
     captured = capsys.readouterr()
-    assert "| A | 2 | 200 | 2.0 ± 1.0 | 2.5 ± 1.0 | 3.0 ± 1.0" in captured.out
+    # two seeds: the bootstrap means are the two values and their mean, so the 95% CI of
+    # each metric spans the two runs
+    assert (
+        "| A | 2 | 200 | 2.0 ± 1.0 | 2.5 ± 1.0 [1.5, 3.5] | 3.0 ± 1.0 [2.0, 4.0] |" in captured.out
+    )
     assert png.is_file()
     assert f"end before step 250, so their metrics cover fewer steps: {short} (100)" in (
         captured.err

@@ -257,9 +257,7 @@ def zoo_command(cfg: ZooConfig) -> None:
     if not entries:
         print("the zoo is empty")
         return
-    print(
-        f"{'name':<14} {'env':<14} {'method':<8} {'preset':<7} {'steps':>9} {'final return':>12}"
-    )
+    print(f"{'name':<14} {'env':<14} {'method':<8} {'preset':<7} {'steps':>9} {'final return':>12}")
     for e in entries:
         print(
             f"{e['name']:<14} {e['env']:<14} {e['method']:<8} {e.get('preset') or '-':<7} "
@@ -396,14 +394,17 @@ def curves_command(cfg: CurvesConfig) -> None:
                 file=sys.stderr,
             )
     png = plot_learning_curves(groups, cfg.out, cfg.title, until_step=cfg.until_step)
-    print("| method | runs | steps | jumpstart | AUC (mean return) | final return (95% CI) |")
+    print(
+        "| method | runs | steps | jumpstart | AUC (mean return; 95% CI) | final return (95% CI) |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for label, dirs in groups.items():
         t = summarize(dirs, cfg.total_timesteps, cfg.until_step)
         print(
             f"| {label} | {t['runs']:.0f} | {t['steps']:,.0f} | "
             f"{t['jumpstart_mean']:.1f} ± {t['jumpstart_std']:.1f} | "
-            f"{t['auc_mean']:.1f} ± {t['auc_std']:.1f} | {t['final_mean']:.1f} ± "
+            f"{t['auc_mean']:.1f} ± {t['auc_std']:.1f} [{t['auc_ci_low']:.1f}, "
+            f"{t['auc_ci_high']:.1f}] | {t['final_mean']:.1f} ± "
             f"{t['final_std']:.1f} [{t['final_ci_low']:.1f}, {t['final_ci_high']:.1f}] |"
         )
     print(f"wrote {png}")

@@ -66,7 +66,7 @@ class StructuredConfig:
     """Sizes and choices of the structured network (``preset`` fills the fields left unset)."""
 
     preset: Literal["lean", "paper"] = "lean"
-    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; ~3.5x faster) or paper (SPEC §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
+    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; 1.9-3.3x faster to train) or paper (SPEC §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
     shared_representation: bool | None = None
     """One G feeding both the actor's F_out and the value head (default: from preset; lean True, paper False)."""
     hidden: int = 64
