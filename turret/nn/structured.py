@@ -25,11 +25,9 @@ API for transfer and for running on another robot's graph: see ``TurretPolicy`` 
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Annotated, Literal, NamedTuple
+from typing import NamedTuple
 
 import torch
-import tyro
 from torch import Tensor, nn
 from torch.distributions import Normal
 
@@ -38,6 +36,8 @@ from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.envs.morphology import Morphology
 from turret.errors import ConfigError
+from turret.nn.config import PRESET_NAMES, PRESETS, StructuredConfig  # noqa: F401 (re-exported)
+from turret.nn.decoder import joint_inputs
 from turret.nn.gat import (  # graph_bias: re-exported, part of the documented API
     Graph,
     NeighbourTable,
@@ -45,125 +45,8 @@ from turret.nn.gat import (  # graph_bias: re-exported, part of the documented A
     graph_bias,  # noqa: F401
     prepare_graph,
 )
-from turret.nn.mlp import MLP, Activation, LateralFn
+from turret.nn.mlp import MLP, LateralFn
 from turret.nn.set_transformer import SetTransformerReadout
-
-#: Names of ``StructuredConfig.preset``.
-PRESET_NAMES = ("lean", "paper")
-
-#: What each preset sets; every other field keeps its own default in both. ``paper`` is
-#: SPEC §3's network exactly as it was before presets existed (the zoo's policies);
-#: ``lean`` is the project default, the measured trade-off of docs/structured_policy.md:
-#: one ``G`` for actor and critic and ``F_read``'s PMA straight on ``P``'s output.
-PRESETS: dict[str, dict[str, object]] = {
-    "lean": {"shared_representation": True, "readout_encoder_layers": 0},
-    "paper": {"shared_representation": False, "readout_encoder_layers": 2},
-}
-
-
-@dataclasses.dataclass(frozen=True)
-class StructuredConfig:
-    """Sizes and choices of the structured network (``preset`` fills the fields left unset)."""
-
-    preset: Literal["lean", "paper"] = "lean"
-    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; 1.9-3.3x faster to train) or paper (SPEC §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
-    shared_representation: bool | None = None
-    """One G feeding both the actor's F_out and the value head (default: from preset; lean True, paper False)."""
-    hidden: int = 64
-    """Node width ``D``: output of ``F_in``, of every layer of ``P``, and of ``F_read``."""
-    in_hidden: tuple[int, ...] = ()
-    """Hidden widths of ``F_in`` (empty: one linear layer ``F -> D`` plus activation)."""
-    propagation: Annotated[
-        Literal["attention", "mean"], tyro.conf.arg(aliases=("--propagation",))
-    ] = "attention"
-    """``P``'s layer: GAT (TURRET) or mean aggregation (the "w/o attention" ablation)."""
-    num_layers: int = 3
-    """Number ``K`` of propagation layers."""
-    heads: int = 4
-    """Attention heads per GAT layer."""
-    head_combine: Literal["mean", "concat"] = "concat"
-    """Combine GAT heads by concat (each head ``D / heads`` wide; GAT's hidden-layer form, 4x cheaper) or by mean (each head ``D`` wide). SPEC §3 allows either."""
-    negative_slope: float = 0.2
-    """LeakyReLU slope of the GAT attention scores."""
-    readout_heads: int = 4
-    """Attention heads of every Set Transformer block in ``F_read``."""
-    readout_encoder_layers: int | None = None
-    """SABs in F_read's encoder; 0 puts the PMA directly on P's output (default: from preset; lean 0, paper 2)."""
-    readout_seeds: int = 4
-    """PMA seeds ``k``; ``s_emb`` is the mean over the ``k`` decoder outputs."""
-    readout_decoder_layers: int = 1
-    """SABs after the PMA in ``F_read``'s decoder."""
-    readout_layer_norm: bool = True
-    """LayerNorms inside the Set Transformer blocks (Lee et al.'s MAB equation)."""
-    readout_mask: bool = True
-    """Mask padded rows out of ``F_read`` (SPEC deviation); False feeds them as zero rows."""
-    s_emb_dim: int = 64
-    """Width of the state embedding ``s_emb``."""
-    out_hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of ``F_out`` and of the value head (lateral mixing acts on these)."""
-    activation: Activation = "tanh"
-    """Activation of ``F_in`` and of the hidden layers of ``F_out`` / value head."""
-    log_std_init: float = 0.0
-    """Initial value of the trainable log-std vector."""
-
-    def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise ConfigError(
-                f"unknown preset {self.preset!r}; choose one of {', '.join(PRESET_NAMES)} "
-                "(--model.preset)"
-            )
-        # Fields left at None take the preset's value; the stored config is always concrete,
-        # so config.json and checkpoints say exactly which network was built.
-        for name, value in PRESETS[self.preset].items():
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, value)
-        if self.propagation not in ("attention", "mean"):
-            raise ConfigError(
-                f"propagation must be 'attention' or 'mean', got {self.propagation!r}"
-            )
-        if self.head_combine not in ("mean", "concat"):
-            raise ConfigError(f"head_combine must be 'mean' or 'concat', got {self.head_combine!r}")
-        if self.head_combine == "concat" and self.hidden % self.heads:
-            raise ConfigError(
-                f"head_combine='concat' needs hidden ({self.hidden}) divisible by heads "
-                f"({self.heads}); change one of them or use head_combine='mean'."
-            )
-        if self.hidden % self.readout_heads:
-            raise ConfigError(
-                f"hidden ({self.hidden}) must be divisible by readout_heads ({self.readout_heads})."
-            )
-        if min(self.num_layers, self.heads, self.readout_seeds, self.hidden, self.s_emb_dim) < 1:
-            raise ConfigError("num_layers, heads, readout_seeds, hidden and s_emb_dim must be >= 1")
-        if min(self.readout_encoder_layers, self.readout_decoder_layers) < 0:
-            raise ConfigError("readout_encoder_layers and readout_decoder_layers must be >= 0")
-
-    @classmethod
-    def from_preset(cls, name: str, **overrides: object) -> StructuredConfig:
-        """The ``name`` preset with ``overrides`` applied (``--model.preset NAME --model.X``)."""
-        return cls(preset=name, **overrides)
-
-    @classmethod
-    def legacy_defaults(cls) -> dict:
-        """What a config written before presets existed stands for: ``paper`` in full.
-
-        Every earlier run, checkpoint and zoo entry was SPEC §3's network; a key it lacks
-        (``preset``, ``shared_representation``) means the paper's value, not today's default.
-        """
-        return dataclasses.asdict(cls(preset="paper"))
-
-    @classmethod
-    def upgrade_dict(cls, d: dict) -> dict:
-        """A saved config in today's form: one written before presets gets ``legacy_defaults``."""
-        return {**cls.legacy_defaults(), **d} if "preset" not in d else dict(d)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> StructuredConfig:
-        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples); see ``upgrade_dict``."""
-        d = cls.upgrade_dict(d)
-        for key in ("in_hidden", "out_hidden"):
-            if key in d:
-                d[key] = tuple(d[key])
-        return cls(**d)
 
 
 def adjacency_tensor(morphology: Morphology) -> Tensor:
@@ -243,14 +126,19 @@ class StructuredNet(nn.Module):
 
     Args:
         feature_dim: Node feature width ``F``.
-        out_channels: ``A`` for the actor, ``1`` for the critic.
+        out_channels: ``A`` for the actor, ``1`` for the critic (ignored with ``per_joint``:
+            the graph decides the number of outputs).
         cfg: Network config.
         output_gain: Orthogonal-init gain of the head's output layer (0.01 actor, 1 critic).
         shared_G: Another net's ``G`` to read through instead of an own one
             (``shared_representation``): it is used, not owned, so its parameters appear
             once, under the owner, in ``parameters()`` and ``state_dict()``.
+        per_joint: Decode one output per joint node with one head shared by all joints
+            (``turret.nn.decoder``), instead of ``out_channels`` outputs from ``s_emb``.
 
-    Shapes: normalised ``x [B, N, F]`` -> ``[B, out_channels]``.
+    Shapes: normalised ``x [B, N, F]`` -> ``[B, out_channels]`` (``[B, N - 1]`` per joint).
+    The head's input is ``s_emb [B, S]``, or ``[B, N - 1, D + S]`` per joint, and its hidden
+    pre-activations are ``[B, H_j]`` or ``[B, N - 1, H_j]``.
     """
 
     def __init__(
@@ -260,27 +148,43 @@ class StructuredNet(nn.Module):
         cfg: StructuredConfig,
         output_gain: float,
         shared_G: RepresentationModel | None = None,
+        per_joint: bool = False,
     ):
         super().__init__()
         if shared_G is None:
             self.G = RepresentationModel(feature_dim, cfg)
         else:  # a plain attribute, not a submodule (see Args)
             object.__setattr__(self, "G", shared_G)
+        self.per_joint = per_joint
+        in_width = cfg.hidden + cfg.s_emb_dim if per_joint else cfg.s_emb_dim
         self.F_out = MLP(
-            cfg.s_emb_dim, cfg.out_hidden, out_channels, cfg.activation, output_gain=output_gain
-        )
+            in_width, cfg.out_hidden, 1 if per_joint else out_channels, cfg.activation,
+            output_gain=output_gain,
+        )  # fmt: skip
 
     def embed(self, x: Tensor, adjacency: Tensor, node_mask: Tensor | None = None) -> Tensor:
         """``s_emb = G(x)``, ``[B, s_emb_dim]``."""
         return self.G(x, adjacency, node_mask)
 
-    def head(self, s_emb: Tensor, lateral: LateralFn | None = None) -> Tensor:
-        """``F_out(s_emb)`` with optional lateral mixing of its hidden pre-activations."""
-        return self.F_out(s_emb, lateral)
+    def features(
+        self, x: Tensor, adjacency: Tensor | Graph, node_mask: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """``(s_emb, the head's input)``: ``s_emb`` itself, or per joint ``[h_v || s_emb]``."""
+        if not self.per_joint:
+            s_emb = self.G(x, adjacency, node_mask)
+            return s_emb, s_emb
+        H = self.G.node_embeddings(x, adjacency, node_mask)
+        s_emb = self.G.F_read(H, node_mask)
+        return s_emb, joint_inputs(H, s_emb)
 
-    def hidden_preactivations(self, s_emb: Tensor) -> list[Tensor]:
-        """``[z^0, ..., z^{J-1}]`` of the head on ``s_emb`` (a source's ``z_i^j``)."""
-        return self.F_out.hidden_preactivations(s_emb)
+    def head(self, head_in: Tensor, lateral: LateralFn | None = None) -> Tensor:
+        """``F_out`` on its input (see ``features``), optionally mixing its pre-activations."""
+        out = self.F_out(head_in, lateral)
+        return out.squeeze(-1) if self.per_joint else out
+
+    def hidden_preactivations(self, head_in: Tensor) -> list[Tensor]:
+        """``[z^0, ..., z^{J-1}]`` of the head on its input (a source's ``z_i^j``)."""
+        return self.F_out.hidden_preactivations(head_in)
 
     def run(
         self,
@@ -290,9 +194,9 @@ class StructuredNet(nn.Module):
         lateral: LateralFn | None = None,
     ) -> NetOutput:
         """One pass returning output, ``s_emb`` and the head's pre-activations."""
-        s_emb = self.G(x, adjacency, node_mask)
-        out, hidden = self.F_out.forward_with_hidden(s_emb, lateral)
-        return NetOutput(out, s_emb, hidden)
+        s_emb, head_in = self.features(x, adjacency, node_mask)
+        out, hidden = self.F_out.forward_with_hidden(head_in, lateral)
+        return NetOutput(out.squeeze(-1) if self.per_joint else out, s_emb, hidden)
 
     def forward(
         self,
@@ -301,7 +205,7 @@ class StructuredNet(nn.Module):
         node_mask: Tensor | None = None,
         lateral: LateralFn | None = None,
     ) -> Tensor:
-        return self.F_out(self.G(x, adjacency, node_mask), lateral)
+        return self.head(self.features(x, adjacency, node_mask)[1], lateral)
 
 
 class TurretPolicy(nn.Module):
@@ -311,7 +215,9 @@ class TurretPolicy(nn.Module):
     transfer applies each source's own normaliser first). ``adjacency`` / ``node_mask``
     default to the robot the policy was built for; pass another robot's
     ``adjacency_tensor(morphology)`` (and a node mask for padded batches) to read its
-    graph. The actor's output width stays this robot's ``A``.
+    graph. The actor's output width stays this robot's ``A``, except with the per-joint
+    decoder (``action_decoder="per_joint"``), which gives one action per joint of the graph
+    it reads (``action_mean``).
 
     Attributes:
         obs_normalizer: ``RunningNorm((F,))``, per feature slot, shared over nodes.
@@ -329,7 +235,8 @@ class TurretPolicy(nn.Module):
         self.cfg = cfg
         self.morphology = morphology
         self.obs_normalizer = RunningNorm((F_dim,))
-        self.actor = StructuredNet(F_dim, action_dim, cfg, output_gain=0.01)
+        per_joint = cfg.action_decoder == "per_joint"
+        self.actor = StructuredNet(F_dim, action_dim, cfg, output_gain=0.01, per_joint=per_joint)
         shared = self.actor.G if cfg.shared_representation else None
         self.critic = StructuredNet(F_dim, 1, cfg, output_gain=1.0, shared_G=shared)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.log_std_init)))
@@ -382,11 +289,33 @@ class TurretPolicy(nn.Module):
         node_mask: Tensor | None = None,
         lateral: LateralFn | None = None,
     ) -> Normal:
-        """``Normal(F_out(G(x)), exp(log_std))`` over ``[B, A]``."""
-        mean = self.actor(
+        """``Normal(F_out(G(x)), exp(log_std))`` over ``[B, A]``.
+
+        Raises:
+            ValueError: a per-joint decoder read a graph with another number of joints than
+                this robot's ``A`` (its std is this robot's): use ``action_mean`` there.
+        """
+        mean = self.action_mean(obs, adjacency, node_mask, lateral)
+        if mean.shape[-1] != self.log_std.numel():
+            raise ValueError(
+                f"this graph has {mean.shape[-1]} joints, but the policy's std is that of "
+                f"'{self.morphology.name}' ({self.log_std.numel()} actions); on another robot "
+                "use action_mean(obs, adjacency=...) and a std of your choice."
+            )
+        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
+
+    def action_mean(
+        self,
+        obs: Tensor,
+        adjacency: Tensor | None = None,
+        node_mask: Tensor | None = None,
+        lateral: LateralFn | None = None,
+    ) -> Tensor:
+        """``F_out(G(x))``: ``[B, A]`` action means; with ``action_decoder="per_joint"``
+        ``[B, N - 1]`` on any robot's graph (one per joint node; ignore padded ones)."""
+        return self.actor(
             self.normalize(obs), self._graph(obs, adjacency, node_mask), node_mask, lateral
         )
-        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
 
     def value(
         self,
@@ -408,8 +337,8 @@ class TurretPolicy(nn.Module):
         ``value(obs)`` on the bound robot.
         """
         x = self.normalize(obs)
-        s_emb = self.actor.embed(x, self.graph)
-        mean = self.actor.head(s_emb)
+        s_emb, head_in = self.actor.features(x, self.graph)
+        mean = self.actor.head(head_in)
         s_val = s_emb if self.shared_representation else self.critic.embed(x, self.graph)
         log_prob, entropy = gaussian_log_prob_entropy(mean, self.log_std, actions)
         return log_prob, entropy, self.critic.head(s_val).squeeze(-1)

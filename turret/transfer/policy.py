@@ -30,6 +30,7 @@ aggregation in the target.
 from __future__ import annotations
 
 import logging
+import math
 
 import torch
 from torch import Tensor, nn
@@ -189,14 +190,17 @@ class TransferPolicy(nn.Module):
 
     def _unpack_aux(self, aux: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         S, B = len(self.sources), aux.shape[0]
-        widths = [
-            self.target.cfg.s_emb_dim,
-            *self.target.cfg.out_hidden,
-            *self.target.cfg.out_hidden,
+        hidden = self.target.cfg.out_hidden
+        # per joint, an actor pre-activation is [A, H_j] per sample: A = the target's joints
+        joints = (self.target.log_std.numel(),) if self.target.actor.per_joint else ()
+        shapes = [(self.target.cfg.s_emb_dim,), *((*joints, h) for h in hidden)]
+        shapes += [(h,) for h in hidden]
+        sizes = [S * math.prod(shape) for shape in shapes]
+        chunks = aux.split(sizes, dim=1)
+        parts = [
+            c.reshape(B, S, *shape).transpose(0, 1) for c, shape in zip(chunks, shapes, strict=True)
         ]
-        chunks = aux.split([S * w for w in widths], dim=1)
-        parts = [c.reshape(B, S, w).transpose(0, 1) for c, w in zip(chunks, widths, strict=True)]
-        J = len(self.target.cfg.out_hidden)
+        J = len(hidden)
         return parts[0], parts[1 : 1 + J], parts[1 + J :]
 
     # ------------------------------------------------------------------ mixing
@@ -254,9 +258,9 @@ class TransferPolicy(nn.Module):
         else:
             embs, actor_z, critic_z = self._unpack_aux(aux)
         x = self.target.normalize(obs)
-        s_emb = self.target.actor.embed(x, self.graph)
+        s_emb, head_in = self.target.actor.features(x, self.graph)
         omega = self._omega(s_emb, embs) if omega is None else omega
-        mean = self.target.actor.head(s_emb, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
+        mean = self.target.actor.head(head_in, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
         if not critic:
             return mean, None, omega
         shared = self.target.shared_representation

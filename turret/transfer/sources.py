@@ -60,6 +60,11 @@ def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> N
         problems.append(
             f"F_out / value-head hidden widths {tuple(s.out_hidden)} != target's {tuple(t.out_hidden)}"
         )
+    if s.action_decoder != t.action_decoder:
+        problems.append(
+            f"action decoder {s.action_decoder!r} != target's {t.action_decoder!r} (the lateral "
+            "connections of a per-joint head are per joint)"
+        )
     if s.s_emb_dim != t.s_emb_dim:
         problems.append(f"s_emb width {s.s_emb_dim} != target's {t.s_emb_dim}")
     if source.morphology.feature_dim != target.morphology.feature_dim:
@@ -67,7 +72,8 @@ def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> N
     if problems:
         raise CheckpointError(
             f"source {name!r} cannot be mixed into the target: {'; '.join(problems)}. Train the "
-            "target with the same --model.out-hidden / --model.s-emb-dim as the sources, or "
+            "target with the same --model.out-hidden / --model.s-emb-dim / --model.action-decoder "
+            "as the sources, or "
             "pick sources with matching sizes."
         )
 

@@ -72,17 +72,18 @@ def lateral_mix(z: Tensor, z_sources: Tensor, omega: Tensor, p: float) -> Tensor
     """Mixes one hidden layer's pre-activations with the sources'.
 
     Args:
-        z: Target pre-activation ``z^j [B, H]``.
-        z_sources: Sources' own pre-activations ``z_i^j`` ``[S, B, H]``.
+        z: Target pre-activation ``z^j [B, ..., H]`` (``[B, A, H]`` for a per-joint head:
+            every joint mixes with the same state's ``omega``).
+        z_sources: Sources' own pre-activations ``z_i^j`` ``[S, B, ..., H]``.
         omega: Source weights ``[B, S]`` (rows sum to 1).
         p: Independence of the target, in ``[0, 1]``; ``p = 1`` returns ``z`` itself.
 
     Returns:
-        ``p * z + (1 - p) * sum_i omega_i z_i^j``, ``[B, H]``.
+        ``p * z + (1 - p) * sum_i omega_i z_i^j``, shaped like ``z``.
     """
     if p >= 1.0:
         return z
-    mixed = torch.einsum("bs,sbh->bh", omega, z_sources)
+    mixed = torch.einsum("bs,sb...->b...", omega, z_sources)
     return p * z + (1.0 - p) * mixed
 
 
