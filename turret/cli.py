@@ -134,6 +134,8 @@ class TransferCommand:
     """Run directory (default: runs/ENV__turret-transfer__sSEED)."""
     resume: bool = False
     """Continue the run in --run-dir from its last checkpoint."""
+    init_from: str | None = None
+    """Start the target network from this trained policy's weights wherever they fit (a run directory or zoo name; e.g. one of the sources)."""
     weighting: Literal["distance", "performance"] = "distance"
     """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
     p_start: float = 0.0
@@ -163,6 +165,7 @@ def transfer_command(cfg: TransferCommand) -> None:
         env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",
         total_timesteps=cfg.total_timesteps,
         seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
+        init_from=cfg.init_from,
     )  # fmt: skip
     _train(run, model)
 

@@ -48,7 +48,13 @@ from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import CheckpointError, ConfigError, TurretError
-from turret.experiments.checkpoint import load_checkpoint, policy_meta, save_checkpoint, save_policy
+from turret.experiments.checkpoint import (
+    atomic_write_json,
+    load_checkpoint,
+    policy_meta,
+    save_checkpoint,
+    save_policy,
+)
 from turret.experiments.config import PPOConfig, RunConfig, field_defaults, to_dict, validate
 from turret.experiments.run_dir import RunDir, code_version
 
@@ -101,6 +107,9 @@ def train(
     try:
         info = env_info_of(envs, cfg.env, cfg.env_kwargs_dict)
         policy = build_policy(spec, info, model_cfg)
+        # --init-from before the run directory exists: a bad source creates nothing. When a
+        # checkpoint is resumed below, it overrides these weights.
+        init_report = initialise_policy(policy, spec, cfg.init_from) if cfg.init_from else None
         full_config, compare = run_config_dict(cfg, spec, model_cfg)
         defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(model_cfg))}
         run = RunDir.prepare(
@@ -112,6 +121,8 @@ def train(
         reward_scaler = RewardScaler(cfg.num_envs, p.gamma, clip=p.reward_clip)
         latest = run.latest_checkpoint() if cfg.resume else None
         if latest is None:
+            if init_report is not None:
+                atomic_write_json(run.path / "init_from.json", init_report)
             envs.reset()
             progress = {"update": 0, "global_step": 0, "elapsed": 0.0}
         else:
@@ -327,6 +338,40 @@ def minibatch_gradients(
     )  # fmt: skip
     out.loss.backward()
     return out
+
+
+def initialise_policy(policy: nn.Module, spec: MethodSpec, source: str) -> dict[str, Any]:
+    """``--init-from``: the policy starts from ``source``'s weights where they fit.
+
+    Returns:
+        What ``RUN/init_from.json`` holds: the copy report and the source's provenance.
+
+    Raises:
+        ConfigError: the method cannot be initialised from another policy.
+        CheckpointError: the source is missing, not a structured policy, or nothing fits.
+    """
+    from turret.experiments.checkpoint import load_policy
+    from turret.experiments.zoo import resolve_source
+
+    if not hasattr(policy, "initialise_from"):
+        raise ConfigError(
+            f"--init-from: method {spec.name!r} cannot start from another policy's weights; "
+            "use --method turret (the baselines add their own)."
+        )
+    source_policy, meta = load_policy(resolve_source(source))
+    report = policy.initialise_from(source_policy)
+    log.info(
+        "initialised from %s: %d tensors copied, %d fresh", source, len(report["copied"]),
+        len(report["fresh"]),
+    )  # fmt: skip
+    return {
+        "source": source,
+        "source_env": meta.get("env", {}).get("env_id"),
+        "source_method": meta.get("method"),
+        "source_global_step": meta.get("global_step"),
+        "source_code_version": meta.get("code_version"),
+        **report,
+    }
 
 
 def training_state(

@@ -37,6 +37,24 @@ def list_zoo() -> list[dict[str, Any]]:
     ]
 
 
+def resolve_source(source: str) -> Path:
+    """A source's directory: a run directory, or a shipped zoo policy by name.
+
+    Raises:
+        CheckpointError: neither exists.
+    """
+    path = Path(source)
+    if path.is_dir():
+        return path
+    if (ZOO_DIR / source).is_dir():
+        return ZOO_DIR / source
+    zoo = sorted(p.name for p in ZOO_DIR.iterdir() if p.is_dir()) if ZOO_DIR.is_dir() else []
+    raise CheckpointError(
+        f"source {source!r} is neither a run directory nor a zoo policy; pass the run "
+        f"directory of a `turret train --method turret` run or one of: {', '.join(zoo) or '(none)'}."
+    )
+
+
 def network_preset(meta: dict[str, Any]) -> str | None:
     """The structured-network preset a policy was trained with (None: not a structured one).
 

@@ -248,6 +248,12 @@ class TurretPolicy(nn.Module):
         self.register_buffer("_nb_index", graph.table.index, persistent=False)
         self.register_buffer("_nb_bias", graph.table.bias, persistent=False)
 
+    def initialise_from(self, source: nn.Module) -> dict:
+        """``--init-from``: copies ``source``'s weights where they fit (``turret.nn.init_from``)."""
+        from turret.nn.init_from import initialise_from
+
+        return initialise_from(self, source)
+
     @property
     def shared_representation(self) -> bool:
         """True when actor and critic read one ``G`` (``critic.G is actor.G``)."""

@@ -123,6 +123,11 @@ class TransferPolicy(nn.Module):
             )
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
+    def initialise_from(self, source: nn.Module) -> dict:
+        """``--init-from``: the target network starts from ``source``'s weights where they fit
+        (the sources stay as loaded)."""
+        return self.target.initialise_from(source)
+
     @property
     def graph(self):
         """The target robot's prepared graph, read by the target and by every source."""

@@ -2,32 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.errors import CheckpointError
-from turret.experiments.zoo import ZOO_DIR
+from turret.experiments.zoo import resolve_source
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
-
-
-def resolve_source(source: str) -> Path:
-    """A source's directory: a run directory, or a shipped zoo policy by name.
-
-    Raises:
-        CheckpointError: neither exists.
-    """
-    path = Path(source)
-    if path.is_dir():
-        return path
-    if (ZOO_DIR / source).is_dir():
-        return ZOO_DIR / source
-    zoo = sorted(p.name for p in ZOO_DIR.iterdir() if p.is_dir()) if ZOO_DIR.is_dir() else []
-    raise CheckpointError(
-        f"source {source!r} is neither a run directory nor a zoo policy; pass the run "
-        f"directory of a `turret train --method turret` run or one of: {', '.join(zoo) or '(none)'}."
-    )
 
 
 def load_source(source: str) -> tuple[TurretPolicy, dict]:

@@ -1,0 +1,159 @@
+"""``--init-from``: a structured policy starts from a trained one's weights where they fit."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import turret
+from turret.algos.policy import EnvInfo
+from turret.errors import CheckpointError
+from turret.experiments.checkpoint import load_policy, policy_meta, save_policy
+from turret.experiments.zoo import ZOO_DIR
+from turret.nn.structured import StructuredConfig, adjacency_tensor, make_turret_policy
+
+
+def _info(env_id: str) -> EnvInfo:
+    m = turret.make(env_id).unwrapped.morphology
+    return EnvInfo(env_id, (m.num_nodes, m.feature_dim), m.num_actuators, m)
+
+
+def _fresh(env_id: str, cfg: StructuredConfig, seed: int = 5):
+    torch.manual_seed(seed)
+    return make_turret_policy(_info(env_id), cfg)
+
+
+def test_the_same_robot_and_network_copies_everything_and_acts_like_the_source():
+    source, _ = load_policy(ZOO_DIR / "Centipede-4")
+    target = _fresh("Centipede-4", StructuredConfig(preset="paper"))
+    report = target.initialise_from(source)
+    assert report["fresh"] == [] and report["log_std"] == "copied"
+    assert set(report["copied"]) == set(target.state_dict())
+    obs = torch.randn(4, *_info("Centipede-4").obs_shape)
+    with torch.no_grad():
+        a, b = target.distribution(obs), source.distribution(obs)
+        assert torch.equal(a.mean, b.mean) and torch.equal(a.stddev, b.stddev)
+        assert torch.equal(target.value(obs), source.value(obs))
+
+
+def test_another_robot_gets_G_and_hidden_layers_and_a_fresh_output_layer():
+    source, _ = load_policy(ZOO_DIR / "Centipede-4")  # paper: actor and critic own a G each
+    target = _fresh("Centipede-12", StructuredConfig())  # lean: one shared G
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    report = target.initialise_from(source)
+    src = source.state_dict()
+    out = "actor.F_out.layers.2"
+    assert set(report["fresh"]) == {f"{out}.weight", f"{out}.bias"}
+    for key in report["fresh"]:
+        assert torch.equal(target.state_dict()[key], before[key])
+    for key in (
+        "actor.G.P.layers.0.lin.weight",
+        "critic.F_out.layers.0.weight",
+        "obs_normalizer.mean",
+    ):
+        assert torch.equal(target.state_dict()[key], src[key]), key
+    torch.testing.assert_close(
+        target.log_std, torch.full((34,), float(source.log_std.detach().mean()))
+    )
+    assert "source mean" in report["log_std"]
+
+
+def test_a_shared_G_source_fills_both_Gs_of_a_paper_target():
+    source = _fresh("Hopper", StructuredConfig(preset="paper", shared_representation=True), seed=1)
+    target = _fresh("Hopper", StructuredConfig(preset="paper"), seed=2)
+    report = target.initialise_from(source)
+    assert report["fresh"] == []
+    for key, value in target.state_dict().items():
+        if key.startswith("critic.G."):
+            assert torch.equal(value, source.state_dict()["actor.G." + key[len("critic.G.") :]])
+
+
+def test_a_per_joint_network_starts_on_a_bigger_robot_as_its_source():
+    """Zero-shot = jumpstart: the initialised target acts exactly as the source on its graph."""
+    cfg = StructuredConfig(action_decoder="per_joint")
+    source = _fresh("Centipede-4", cfg, seed=1)
+    source.obs_normalizer.update(torch.randn(40, *_info("Centipede-4").obs_shape) * 3)
+    target = _fresh("Centipede-12", cfg, seed=2)
+    report = target.initialise_from(source)
+    assert report["fresh"] == []
+    obs = torch.randn(3, *_info("Centipede-12").obs_shape)
+    adj12 = adjacency_tensor(_info("Centipede-12").morphology)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            target.action_mean(obs), source.action_mean(obs, adjacency=adj12)
+        )
+
+
+def test_nothing_fits_or_no_structured_source_is_a_clear_error():
+    source = _fresh("Hopper", StructuredConfig(hidden=32, s_emb_dim=32, out_hidden=(32,)))
+    target = _fresh("Hopper", StructuredConfig())
+    with pytest.raises(CheckpointError, match="no weight of the source fits"):
+        target.initialise_from(source)
+    with pytest.raises(CheckpointError, match="needs a structured policy"):
+        target.initialise_from(torch.nn.Linear(2, 2))
+
+
+def _cli(run_dir, *extra):
+    return ["train", "--env", "Centipede-4", "--method", "turret", "--total-timesteps", "128",
+            "--num-envs", "2", "--ppo.steps-per-update", "128", "--ppo.num-minibatches", "2",
+            "--ppo.update-epochs", "1", "--run-dir", str(run_dir), *extra]  # fmt: skip
+
+
+def test_cli_init_from_writes_its_report_and_refuses_the_mlp(tmp_path, capsys):
+    from turret.cli import main
+
+    src = tmp_path / "src"
+    src.mkdir()
+    policy = _fresh("Centipede-4", StructuredConfig())
+    save_policy(
+        src / "model",
+        policy,
+        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
+    )
+    main(_cli(tmp_path / "run", "--init-from", str(src)))
+    report = json.loads((tmp_path / "run" / "init_from.json").read_text())
+    assert report["source"] == str(src) and report["source_env"] == "Centipede-4"
+    assert report["fresh"] == [] and "actor.G.F_in.layers.0.weight" in report["copied"]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["run"]["init_from"] == str(
+        src
+    )
+    with pytest.raises(SystemExit):
+        main(["train", "--env", "Hopper", "--method", "ppo", "--total-timesteps", "64",
+              "--run-dir", str(tmp_path / "mlp"), "--init-from", str(src)])  # fmt: skip
+    assert "cannot start from another policy's weights" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(_cli(tmp_path / "missing", "--init-from", "no-such-policy"))
+    assert "neither a run directory nor a zoo policy" in capsys.readouterr().err
+    assert not (tmp_path / "missing").exists()  # a bad source creates nothing
+
+
+class _KilledError(Exception):
+    pass
+
+
+def test_a_fine_tuned_run_resumes_exactly(tmp_path):
+    from test_presets import _rows, _tiny_turret  # same folder (rootdir on sys.path)
+
+    from turret.algos.ppo import train
+
+    small = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(8,))
+    src = tmp_path / "src"
+    src.mkdir()
+    save_policy(
+        src / "model",
+        _fresh("Centipede-4", small),
+        policy_meta("turret", small, _info("Centipede-4"), "graph"),
+    )
+    train(_tiny_turret(tmp_path / "full", init_from=str(src)), small)
+
+    def die(row):
+        if row["update"] == 3:
+            raise _KilledError
+
+    with pytest.raises(_KilledError):
+        train(_tiny_turret(tmp_path / "killed", init_from=str(src)), small, callback=die)
+    # resuming loads the checkpoint (update 2) over the initialised weights
+    train(_tiny_turret(tmp_path / "killed", init_from=str(src), resume=True), small)
+    assert _rows(tmp_path / "killed") == _rows(tmp_path / "full")

@@ -1,0 +1,89 @@
+"""Fine-tuning: start a structured policy from a trained one's weights (``--init-from``).
+
+The paper's "+fine-tune" baselines and the transfer study's initialisation factor. Every
+weight of the target whose role exists in the source is copied:
+
+- ``G`` (``F_in``, ``P``, ``F_read``) in full: it reads any robot's graph, so its shapes
+  never depend on the robot. A target with its own critic ``G`` started from a source
+  with a shared one gets the source's shared ``G`` in both.
+- the hidden layers of ``F_out`` and of the value head, and the value output;
+- the action output layer where its shape matches: always with the per-joint decoder (one
+  head for every joint), with the global decoder only when both robots have the same
+  number of actions;
+- the observation normaliser (per feature slot, the same slots on every robot), so that
+  the copied network sees its inputs on the scale it was trained on;
+- ``log_std`` by joint: copied when the action counts match, otherwise every joint gets the
+  source's mean log-std (a source that settled near std 0.27 should not restart at 1).
+
+Everything else (a shape that differs) stays freshly initialised. The report lists both;
+``train`` writes it, with the source's provenance, to ``RUN/init_from.json``. Nothing
+matching, or a source that is not a structured policy, is an error.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from turret.errors import CheckpointError
+from turret.nn.structured import TurretPolicy
+
+
+def _source_tensor(source_state: dict, key: str, shared: bool) -> torch.Tensor | None:
+    if key in source_state:
+        return source_state[key]
+    if shared and key.startswith("critic.G."):  # the source's one G stands for both
+        return source_state.get("actor.G." + key[len("critic.G.") :])
+    return None
+
+
+def initialise_from(target: TurretPolicy, source: Any) -> dict[str, Any]:
+    """Copies ``source``'s weights into ``target`` where they fit; returns the report.
+
+    Args:
+        target: The policy to initialise (in place).
+        source: A ``TurretPolicy``, or a transfer run's policy (its ``target`` is used).
+
+    Returns:
+        ``{"copied": [keys], "fresh": [keys], "log_std": how it was set}``.
+
+    Raises:
+        CheckpointError: the source is not a structured policy, or no weight fits.
+    """
+    if not isinstance(source, TurretPolicy):
+        source = getattr(source, "target", source)  # a transfer run's target network
+    if not isinstance(source, TurretPolicy):
+        raise CheckpointError(
+            f"--init-from needs a structured policy (`turret train --method turret` or a zoo "
+            f"entry); got a {type(source).__name__}."
+        )
+    src_state = source.state_dict()
+    shared = source.shared_representation
+    state = target.state_dict()
+    copied, fresh = [], []
+    for key, value in state.items():
+        if key == "log_std":
+            continue
+        src = _source_tensor(src_state, key, shared)
+        if src is not None and src.shape == value.shape:
+            state[key] = src.detach().clone().to(value.dtype)
+            copied.append(key)
+        else:
+            fresh.append(key)
+    if not any(k.startswith(("actor.", "critic.")) for k in copied):
+        raise CheckpointError(
+            "no weight of the source fits the target network (different --model sizes or "
+            "node features); fine-tune from a policy with the same --model.hidden, "
+            "--model.s-emb-dim and --model.out-hidden."
+        )
+    src_std = source.log_std.detach()
+    if src_std.shape == target.log_std.shape:
+        state["log_std"] = src_std.clone()
+        how = "copied"
+    else:
+        state["log_std"] = torch.full_like(target.log_std, float(src_std.mean()))
+        how = f"source mean {float(src_std.mean()):.3f} for every joint ({src_std.numel()} -> {target.log_std.numel()} actions)"
+    copied.append("log_std")
+    target.load_state_dict(state)
+    return {"copied": copied, "fresh": fresh, "log_std": how}
