@@ -248,6 +248,30 @@ def robots_command(cfg: RobotsConfig) -> None:
 
 
 @dataclasses.dataclass(frozen=True)
+class UntrainedConfig:
+    """``turret untrained --env ENV --run-dir DIR``: a noise-source control."""
+
+    env: str
+    """Robot the untrained network is built for."""
+    run_dir: Path
+    """Where model.safetensors / model.json go (usable as --source and --init-from)."""
+    seed: int = 0
+    """Seed of the random weights."""
+    normaliser_from: str | None = None
+    """Copy this trained policy's observation normaliser (run directory or zoo name), so only the weights differ from it."""
+    model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """The network (match the sources it stands in for, e.g. --model.preset paper for the zoo's)."""
+
+
+def untrained_command(cfg: UntrainedConfig) -> None:
+    """Save an untrained structured policy: the noise-source control of a transfer."""
+    from turret.experiments.controls import save_untrained
+
+    path = save_untrained(cfg.env, cfg.run_dir, cfg.model, cfg.seed, cfg.normaliser_from)
+    print(f"untrained {cfg.model.preset} policy for {cfg.env}: {path}")
+
+
+@dataclasses.dataclass(frozen=True)
 class ZooConfig:
     """``turret zoo``."""
 
@@ -423,6 +447,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], None]]] = {
     "curves": (CurvesConfig, curves_command),
     "robots": (RobotsConfig, robots_command),
     "zoo": (ZooConfig, zoo_command),
+    "untrained": (UntrainedConfig, untrained_command),
 }
 
 
