@@ -169,3 +169,50 @@ def test_trains_and_reloads(tmp_path):
     obs = torch.randn(3, *_info("Centipede-4").obs_shape)
     with torch.no_grad():
         assert torch.equal(loaded.action_mean(obs), result.policy.eval().action_mean(obs))
+
+
+def test_mix_output_mixes_the_action_means_joint_by_joint(tmp_path):
+    sources = (
+        _source(tmp_path, "Centipede-4", SMALL, 1),
+        _source(tmp_path, "Centipede-6", SMALL, 2),
+    )
+    policies = {}
+    for mix in (False, True):
+        torch.manual_seed(0)
+        cfg = TransferConfig(sources=sources, target=SMALL, mix_output=mix)
+        policies[mix] = make_transfer_policy(_info("Centipede-5"), cfg)
+        policies[mix].set_training_progress(0.2)
+    p = float(policies[True].p)
+    obs = torch.randn(4, *_info("Centipede-5").obs_shape)
+    hidden_only, _, omega = policies[False].mixed_outputs(obs)
+    adj = policies[True].target.adjacency
+    src_means = torch.stack([s.action_mean(obs, adjacency=adj) for s in policies[True].sources])
+    by_hand = p * hidden_only + (1 - p) * (omega.T[:, :, None] * src_means).sum(0)
+    mean, _, _ = policies[True].mixed_outputs(obs)
+    torch.testing.assert_close(mean, by_hand)
+    actions = torch.randn(4, policies[True].target.log_std.numel())
+    aux = policies[True].rollout_aux(obs)
+    for a, b in zip(
+        policies[True].evaluate_actions(obs, actions, aux),
+        policies[True].evaluate_actions(obs, actions),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b)
+
+
+def test_mix_output_with_the_global_decoder_needs_equal_action_counts(tmp_path):
+    from turret.errors import ConfigError
+
+    glob = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12,))
+    own = _source(tmp_path, "Centipede-4", glob, 1)
+    policy = make_transfer_policy(
+        _info("Centipede-4"), TransferConfig(sources=(own,), target=glob, mix_output=True)
+    )  # self-transfer: same actions, so the output layer can mix
+    policy.set_training_progress(0.0)  # p = 0: the means are the source's own
+    obs = torch.randn(3, *_info("Centipede-4").obs_shape)
+    torch.testing.assert_close(policy.mixed_outputs(obs)[0], policy.sources[0].action_mean(obs))
+    other = _source(tmp_path, "Centipede-6", glob, 2)
+    with pytest.raises(ConfigError, match="needs sources with the target's 10 actions"):
+        make_transfer_policy(
+            _info("Centipede-4"), TransferConfig(sources=(other,), target=glob, mix_output=True)
+        )

@@ -146,6 +146,8 @@ class TransferCommand:
     """omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller sharpens (docs/transfer.md)."""
     omega_distance: Literal["absolute", "relative"] = "absolute"
     """absolute: d^2 as in the paper; relative: d^2 over its mean across sources (scale-free)."""
+    mix_output: bool = False
+    """Also mix the action output layer with the sources' action means (per joint with --model.action-decoder per_joint); the paper mixes hidden layers only."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The target's structured network (``--propagation mean``: "w/o attention")."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -159,7 +161,7 @@ def transfer_command(cfg: TransferCommand) -> None:
     model = TransferConfig(
         sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
         p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
-        omega_distance=cfg.omega_distance, target=cfg.model,
+        omega_distance=cfg.omega_distance, mix_output=cfg.mix_output, target=cfg.model,
     )  # fmt: skip
     run = RunConfig(
         env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",

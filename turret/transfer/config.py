@@ -36,6 +36,8 @@ class TransferConfig:
     """``distance`` weighting: ``absolute`` inverts d_i^2 as the paper does; ``relative``
     inverts d_i^2 / mean over sources of d^2 at the same state, so omega does not depend
     on the embedding scale (an extension, docs/transfer.md)."""
+    mix_output: bool = False
+    """Also mix the action output layer, ``mu = p * mu + (1 - p) * sum_i omega_i mu_i`` (an extension: per joint with ``action_decoder="per_joint"``; with the global decoder the sources need the target's number of actions)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200

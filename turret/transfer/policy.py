@@ -8,7 +8,8 @@ pre-activations ``z_i^j``. Per state,
     omega = softmax(1 / (||s_emb - s_emb_i||^2 + eps))            (the target's actor G)
     z^j  <- p * z^j + (1 - p) * sum_i omega_i z_i^j                every hidden layer j
 
-in the target's ``F_out`` and in its value head; output layers stay the target's own. ``p``
+in the target's ``F_out`` and in its value head; output layers stay the target's own
+(``mix_output`` mixes the action means too, an extension for the transfer study). ``p``
 rises linearly from ``p_start`` to 1 over the first ``p_ramp_fraction`` of training; at
 ``p = 1`` the policy is exactly the target network and the sources are no longer run.
 
@@ -170,15 +171,16 @@ class TransferPolicy(nn.Module):
 
         Returns:
             ``s_emb_i [S, B, D]``, the actor pre-activations ``[S, B, H_j]`` per hidden
-            layer ``j`` of ``F_out``, and the value head's likewise (``[]`` without
-            ``critic``).
+            layer ``j`` of ``F_out`` (``[S, B, A, H_j]`` per joint), with ``mix_output``
+            followed by the sources' action means ``[S, B, A]``, and the value head's
+            pre-activations likewise (``[]`` without ``critic``).
         """
         embs, actor_z, critic_z = [], [], []
         for src in self.sources:
             x = src.normalize(obs)
             a = src.actor.run(x, self.graph)
             embs.append(a.s_emb)
-            actor_z.append(a.hidden)
+            actor_z.append([*a.hidden, a.out] if self.cfg.mix_output else a.hidden)
             if critic:  # a source with one shared G reads its value head from a.s_emb
                 s_val = a.s_emb if src.shared_representation else src.critic.embed(x, self.graph)
                 critic_z.append(src.critic.hidden_preactivations(s_val))
@@ -197,15 +199,17 @@ class TransferPolicy(nn.Module):
         S, B = len(self.sources), aux.shape[0]
         hidden = self.target.cfg.out_hidden
         # per joint, an actor pre-activation is [A, H_j] per sample: A = the target's joints
-        joints = (self.target.log_std.numel(),) if self.target.actor.per_joint else ()
+        A = self.target.log_std.numel()
+        joints = (A,) if self.target.actor.per_joint else ()
         shapes = [(self.target.cfg.s_emb_dim,), *((*joints, h) for h in hidden)]
+        shapes += [(A,)] if self.cfg.mix_output else []  # the sources' action means
         shapes += [(h,) for h in hidden]
         sizes = [S * math.prod(shape) for shape in shapes]
         chunks = aux.split(sizes, dim=1)
         parts = [
             c.reshape(B, S, *shape).transpose(0, 1) for c, shape in zip(chunks, shapes, strict=True)
         ]
-        J = len(hidden)
+        J = len(hidden) + int(self.cfg.mix_output)
         return parts[0], parts[1 : 1 + J], parts[1 + J :]
 
     # ------------------------------------------------------------------ mixing
@@ -266,6 +270,8 @@ class TransferPolicy(nn.Module):
         s_emb, head_in = self.target.actor.features(x, self.graph)
         omega = self._omega(s_emb, embs) if omega is None else omega
         mean = self.target.actor.head(head_in, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
+        if self.cfg.mix_output:  # the output layer mixes like the hidden ones (its z is mu)
+            mean = lateral_mix(mean, actor_z[-1], omega, p)
         if not critic:
             return mean, None, omega
         shared = self.target.shared_representation

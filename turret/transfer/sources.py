@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
-from turret.errors import CheckpointError
+from turret.errors import CheckpointError, ConfigError
 from turret.experiments.zoo import resolve_source
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
@@ -65,6 +65,13 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
     for src in cfg.sources:
         policy, meta = load_source(src)
         check_compatible(target, policy, src)
+        global_mix = cfg.mix_output and not target.actor.per_joint
+        if global_mix and policy.log_std.numel() != target.log_std.numel():
+            raise ConfigError(
+                f"--mix-output with the global decoder needs sources with the target's "
+                f"{target.log_std.numel()} actions; {src!r} has {policy.log_std.numel()}. "
+                "Use --model.action-decoder per_joint (target and sources) to mix per joint."
+            )
         sources.append(policy)
         names.append(meta["env"]["env_id"])
     return TransferPolicy(target, sources, names, cfg, env_info.env_id, env_info.env_kwargs)
