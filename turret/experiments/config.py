@@ -86,7 +86,7 @@ class RunConfig:
     resume: bool = False
     """Continue the run in --run-dir from its last checkpoint."""
     init_from: str | None = None
-    """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/structured_policy.md)."""
+    """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always after the last)."""
     env_threads: int = 0

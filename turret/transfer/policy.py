@@ -18,8 +18,9 @@ Choices the paper leaves open: ``omega`` is a measurement, so it is detached (th
 the policy (one weight per state, the quantity ``turret omega`` plots), using each source's
 own critic pre-activations (for a source with a shared representation, its value head
 reads the ``s_emb_i`` of its one ``G``). Sources and target may be of either preset
-(``lean`` / ``paper``): only the head widths must match. The sources' outputs for a rollout batch are computed once and
-cached for the PPO epochs (``rollout_aux``): they are fixed functions of the observation.
+(``lean`` / ``paper``): only the head widths must match. The sources' outputs for a
+rollout batch are computed once and cached for the PPO epochs (``rollout_aux``): they are
+fixed functions of the observation.
 
 Ablations: ``weighting="performance"`` (paper's *w/o distance*) replaces omega with a
 state-independent softmax over each source's mean return on the target (measured by
