@@ -104,6 +104,7 @@ def train(
 
     # Envs and policy first: an unknown env or a bad model fails before the run dir is touched.
     envs = make_vec_env(cfg, spec)
+    lock = None
     try:
         info = env_info_of(envs, cfg.env, cfg.env_kwargs_dict)
         policy = build_policy(spec, info, model_cfg)
@@ -115,6 +116,7 @@ def train(
         run = RunDir.prepare(
             cfg.resolved_run_dir, full_config, resume=cfg.resume, compare=compare, defaults=defaults
         )
+        lock = run.lock()  # one training per run directory; released in the finally below
         optimizer = FlatAdam(
             policy, lr=p.learning_rate, eps=p.adam_eps, max_grad_norm=p.max_grad_norm
         )
@@ -149,6 +151,8 @@ def train(
         )
     except BaseException:
         envs.close()
+        if lock is not None:
+            lock.release()
         raise
     if progress["update"] >= cfg.num_updates:
         log.info("%s is already complete (%d updates)", run.path, progress["update"])
@@ -308,6 +312,7 @@ def train(
         stop.restore()
         metrics_log.close()
         envs.close()
+        lock.release()
     stopped_by = stop.signal.name if stop.requested else None
     return TrainResult(run_dir=run, policy=policy, metrics=rows, stopped_by=stopped_by)
 

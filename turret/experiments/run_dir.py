@@ -8,6 +8,7 @@ Layout (the same for every method, so one plotting path serves all)::
     RUN/model.{safetensors,json}     latest policy, for ``turret eval`` / ``load_policy``
     RUN/checkpoints/update_NNNNNN.{safetensors,json}   full training state
     RUN/checkpoints/latest.json      name of the newest complete training checkpoint
+    RUN/.lock                        held while a process trains here (``RunLock``)
 
 A training checkpoint is written under a new name and only then named in ``latest.json``
 (atomically), after which older ones are deleted; a crash at any point leaves the last
@@ -24,7 +25,10 @@ import io
 import json
 import logging
 import math
+import os
+import socket
 import subprocess
+import time
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +117,69 @@ def config_differences(saved: Any, given: Any, prefix: str = "", defaults: Any =
     return [] if saved == given else [f"{prefix}: {saved!r} (saved) vs {given!r} (given)"]
 
 
+class RunLock:
+    """An exclusive lock on a run directory while one process trains in it.
+
+    Two trainings in one directory (a second shell's ``--resume``, a retried cluster task)
+    would both append to ``metrics.csv`` and overwrite each other's checkpoints. The lock
+    is ``flock`` on ``RUN/.lock``: the kernel releases it when its process ends, however it
+    ends, so a lock file left by a killed process is stale by construction and the next
+    ``acquire`` takes it over. The file names its holder (pid, host, start time) for the
+    error message; a clean ``release`` deletes it.
+    """
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / ".lock"
+        self._file = None
+
+    def acquire(self) -> RunLock:
+        """Takes the lock; returns self.
+
+        Raises:
+            ConfigError: another live process holds it (the message names the holder).
+        """
+        try:
+            import fcntl
+        except ImportError:  # not POSIX (Windows): no advisory locks; say so once
+            log.warning(
+                "cannot lock %s on this platform; run one training per directory", self.path
+            )
+            return self
+        f = open(self.path, "a+")  # noqa: SIM115 (held until release)
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            f.close()
+            raise ConfigError(
+                f"{self.path.parent} is in use by another training ({holder}); wait for it to "
+                "finish or stop it, or train in another --run-dir"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(
+            json.dumps(
+                {
+                    "pid": os.getpid(),
+                    "host": socket.gethostname(),
+                    "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                }
+            )
+        )
+        f.flush()
+        self._file = f
+        return self
+
+    def release(self) -> None:
+        """Deletes the lock file and releases the lock (idempotent)."""
+        if self._file is None:
+            return
+        self.path.unlink(missing_ok=True)
+        self._file.close()  # closing the descriptor drops the flock
+        self._file = None
+
+
 class RunDir:
     """Paths and files of one run directory (see the module docstring)."""
 
@@ -175,6 +242,10 @@ class RunDir:
         run.path.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run.config_path, {**config, "compare": compare})
         return run
+
+    def lock(self) -> RunLock:
+        """The acquired ``RunLock`` of this directory (``ConfigError`` if another holds it)."""
+        return RunLock(self.path).acquire()
 
     # ------------------------------------------------------------------ checkpoints
 
