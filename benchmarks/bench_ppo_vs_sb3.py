@@ -73,7 +73,7 @@ def run_sb3(total: int, num_envs: int, seed: int, threads: int, env: str = "Hopp
 def run_turret(total: int, num_envs: int, seed: int, threads: int, env_threads: int) -> float:
     """Trains turret's PPO (method ``ppo``); returns env steps per second."""
     from turret.algos.ppo import train
-    from turret.experiments.config import RunConfig
+    from turret.persist.config import RunConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = RunConfig(
@@ -102,7 +102,7 @@ def optimiser_phase(repeats: int) -> dict[str, float]:
     from turret.algos.flat_adam import FlatAdam
     from turret.algos.mlp_policy import MLPPolicy
     from turret.algos.ppo import minibatch_gradients
-    from turret.experiments.config import PPOConfig
+    from turret.persist.config import PPOConfig
 
     torch.set_num_threads(1)
     n, p = 2048, PPOConfig()

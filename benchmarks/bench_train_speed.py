@@ -38,9 +38,9 @@ from bench_structured_net import bench_robot, matmul_gflops, report
 
 import turret
 from turret.algos.ppo import train
-from turret.experiments.config import PPOConfig, RunConfig
-from turret.experiments.run_dir import library_versions
 from turret.nn.structured import StructuredConfig
+from turret.persist.config import PPOConfig, RunConfig
+from turret.persist.provenance import library_versions
 
 NUM_ENVS = 4
 """The goal's setting (the speed issue): 2048 steps per update over 4 envs."""

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 import torch
 
+from turret.algos.loading import load_policy
 from turret.algos.mlp_policy import MLPConfig, MLPPolicy
 from turret.algos.policy import EnvInfo, Policy, get_method, list_methods
 from turret.errors import CheckpointError, ConfigError
-from turret.experiments.checkpoint import (
+from turret.persist.checkpoint import (
     checkpoint_paths,
     decode_state,
     encode_state,
     load_checkpoint,
-    load_policy,
     policy_meta,
     save_checkpoint,
     save_policy,

@@ -186,7 +186,7 @@ def test_ctrl_c_or_sigterm_stop_at_an_update_with_a_checkpoint_and_resume_exactl
 
 
 def test_resume_repairs_a_half_written_model_and_removes_temp_files(tmp_path):
-    from turret.experiments.checkpoint import load_policy
+    from turret.algos.loading import load_policy
 
     run_dir = tmp_path / "run"
     main(train_args(run_dir, steps=512))

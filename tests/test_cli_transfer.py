@@ -14,8 +14,8 @@ from test_transfer import SMALL, _save_source
 from turret.algos.ppo import TIME_COLUMNS, train
 from turret.analysis.omega import rollout_omega
 from turret.cli import main
-from turret.experiments.config import PPOConfig, RunConfig
 from turret.experiments.demo import DemoConfig, run_demo
+from turret.persist.config import PPOConfig, RunConfig
 from turret.transfer.config import TransferConfig
 
 TINY_PPO = PPOConfig(steps_per_update=64, num_minibatches=2, update_epochs=2)

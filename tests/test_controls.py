@@ -6,8 +6,8 @@ import pytest
 import torch
 from test_presets import _info  # same folder (rootdir on sys.path)
 
+from turret.algos.loading import load_policy
 from turret.cli import main
-from turret.experiments.checkpoint import load_policy
 from turret.experiments.zoo import ZOO_DIR
 from turret.nn.structured import StructuredConfig
 from turret.transfer.config import TransferConfig

@@ -7,12 +7,13 @@ import torch
 from test_nn_structured import F_DIM, make_policy, random_tree  # same folder (rootdir on sys.path)
 
 import turret
+from turret.algos.loading import load_policy
 from turret.algos.policy import EnvInfo
 from turret.algos.ppo import train
 from turret.errors import CheckpointError
-from turret.experiments.checkpoint import load_policy, policy_meta, save_policy
-from turret.experiments.config import PPOConfig, RunConfig
 from turret.nn.structured import StructuredConfig, adjacency_tensor, make_turret_policy
+from turret.persist.checkpoint import policy_meta, save_policy
+from turret.persist.config import PPOConfig, RunConfig
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
 from turret.transfer.sources import make_transfer_policy

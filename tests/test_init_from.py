@@ -8,11 +8,12 @@ import pytest
 import torch
 
 import turret
+from turret.algos.loading import load_policy
 from turret.algos.policy import EnvInfo
 from turret.errors import CheckpointError
-from turret.experiments.checkpoint import load_policy, policy_meta, save_policy
 from turret.experiments.zoo import ZOO_DIR
 from turret.nn.structured import StructuredConfig, adjacency_tensor, make_turret_policy
+from turret.persist.checkpoint import policy_meta, save_policy
 
 
 def _info(env_id: str) -> EnvInfo:

@@ -12,14 +12,15 @@ import torch
 
 from turret.algos.evaluate import evaluate
 from turret.algos.flat_adam import FlatAdam
+from turret.algos.loading import load_policy
 from turret.algos.mlp_policy import MLPConfig, MLPPolicy
 from turret.algos.policy import MethodSpec, evaluate_actions, evaluate_rollout, register_method
 from turret.algos.ppo import TIME_COLUMNS, minibatch_gradients, train
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import TurretError
-from turret.experiments.checkpoint import load_checkpoint, load_policy
-from turret.experiments.config import PPOConfig, RunConfig
-from turret.experiments.run_dir import RunDir
+from turret.persist.checkpoint import load_checkpoint
+from turret.persist.config import PPOConfig, RunConfig
+from turret.persist.run_dir import RunDir
 
 REQUIRED_COLUMNS = [
     "global_step", "update", "charts/episodic_return", "charts/episodic_length",

@@ -17,12 +17,11 @@ import torch
 from safetensors.torch import load_file
 
 import turret
+from turret.algos.loading import load_policy
 from turret.algos.policy import EnvInfo
 from turret.algos.ppo import TIME_COLUMNS, train
 from turret.cli import main
 from turret.errors import ConfigError
-from turret.experiments.checkpoint import load_policy, policy_meta, save_policy
-from turret.experiments.config import PPOConfig, RunConfig, from_dict, to_dict
 from turret.experiments.zoo import ZOO_DIR
 from turret.nn.structured import (
     PRESETS,
@@ -30,6 +29,8 @@ from turret.nn.structured import (
     adjacency_tensor,
     make_turret_policy,
 )
+from turret.persist.checkpoint import policy_meta, save_policy
+from turret.persist.config import PPOConfig, RunConfig, from_dict, to_dict
 from turret.transfer.config import TransferConfig
 from turret.transfer.sources import make_transfer_policy
 

@@ -13,8 +13,8 @@ import pytest
 
 from turret.algos.ppo import train
 from turret.errors import ConfigError
-from turret.experiments.config import PPOConfig, RunConfig
-from turret.experiments.run_dir import RunLock
+from turret.persist.config import PPOConfig, RunConfig
+from turret.persist.run_dir import RunLock
 
 
 def _cfg(run_dir, **kw) -> RunConfig:
@@ -53,7 +53,7 @@ def test_a_second_training_in_a_locked_run_is_refused_and_nothing_changes(tmp_pa
 
 def test_the_lock_of_a_killed_process_is_stale(tmp_path):
     holder = (
-        "import sys, time; from turret.experiments.run_dir import RunLock; "
+        "import sys, time; from turret.persist.run_dir import RunLock; "
         "lock = RunLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(60)"
     )
     proc = subprocess.Popen(

@@ -12,8 +12,8 @@ import torch
 import turret
 from turret.algos.policy import EnvInfo, evaluate_rollout
 from turret.errors import CheckpointError, ConfigError
-from turret.experiments.checkpoint import policy_meta, save_policy
 from turret.nn.structured import StructuredConfig, make_turret_policy
+from turret.persist.checkpoint import policy_meta, save_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.sources import make_transfer_policy
 from turret.transfer.weights import (

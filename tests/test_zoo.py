@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import turret
+from turret.algos.loading import load_policy
 from turret.analysis.metrics import final_return, read_curve
-from turret.experiments.checkpoint import load_policy
 from turret.experiments.zoo import ZOO_DIR, export_run, list_zoo, network_preset
 from turret.nn.structured import TurretPolicy
 

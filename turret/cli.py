@@ -25,9 +25,9 @@ import tyro
 
 from turret.algos.stop import TrainingStopped, exit_status
 from turret.errors import ConfigError, TurretError
-from turret.experiments.config import PPOConfig, RunConfig
 from turret.experiments.demo import DemoConfig
 from turret.nn.structured import StructuredConfig
+from turret.persist.config import PPOConfig, RunConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,8 +195,8 @@ def eval_command(cfg: EvalConfig) -> None:
     import numpy as np
 
     from turret.algos.evaluate import evaluate
-    from turret.experiments.checkpoint import load_policy
-    from turret.experiments.config import parse_env_kwargs
+    from turret.algos.loading import load_policy
+    from turret.persist.config import parse_env_kwargs
 
     policy, meta = load_policy(cfg.run)
     env_id = cfg.env or meta["env"]["env_id"]

@@ -14,8 +14,8 @@ import torch
 from safetensors.torch import save_file
 
 import turret
+from turret.algos.loading import load_policy
 from turret.algos.policy import EnvInfo
-from turret.experiments.checkpoint import load_policy
 from turret.experiments.zoo import ZOO_DIR
 from turret.nn.structured import StructuredConfig, adjacency_tensor, make_turret_policy
 

@@ -48,15 +48,16 @@ from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import CheckpointError, ConfigError, TurretError
-from turret.experiments.checkpoint import (
+from turret.persist.checkpoint import (
     atomic_write_json,
     load_checkpoint,
     policy_meta,
     save_checkpoint,
     save_policy,
 )
-from turret.experiments.config import PPOConfig, RunConfig, field_defaults, to_dict, validate
-from turret.experiments.run_dir import RunDir, code_version
+from turret.persist.config import PPOConfig, RunConfig, field_defaults, to_dict, validate
+from turret.persist.provenance import code_version
+from turret.persist.run_dir import RunDir
 
 log = logging.getLogger(__name__)
 
@@ -355,8 +356,7 @@ def initialise_policy(policy: nn.Module, spec: MethodSpec, source: str) -> dict[
         ConfigError: the method cannot be initialised from another policy.
         CheckpointError: the source is missing, not a structured policy, or nothing fits.
     """
-    from turret.experiments.checkpoint import load_policy
-    from turret.experiments.zoo import resolve_source
+    from turret.algos.loading import load_policy, resolve_source
 
     if not hasattr(policy, "initialise_from"):
         raise ConfigError(

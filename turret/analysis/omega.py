@@ -40,7 +40,7 @@ def rollout_omega(
     episode.
     """
     import turret
-    from turret.experiments.checkpoint import load_policy
+    from turret.algos.loading import load_policy
     from turret.transfer.config import OMEGA_DISTANCES
     from turret.transfer.policy import TransferPolicy
 

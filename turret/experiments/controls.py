@@ -36,11 +36,11 @@ def save_untrained(
         ConfigError: ``run_dir`` already holds a policy.
         CheckpointError: ``normaliser_from`` is missing or reads other node features.
     """
+    from turret.algos.loading import load_policy, resolve_source
     from turret.algos.policy import get_method
     from turret.algos.ppo import env_info_of, make_vec_env
-    from turret.experiments.checkpoint import load_policy, policy_meta, save_policy
-    from turret.experiments.config import RunConfig
-    from turret.experiments.zoo import resolve_source
+    from turret.persist.checkpoint import policy_meta, save_policy
+    from turret.persist.config import RunConfig
 
     run_dir = Path(run_dir)
     if (run_dir / "model.json").exists():

@@ -19,8 +19,8 @@ import tyro
 
 from turret.analysis.metrics import summarize
 from turret.analysis.plots import plot_learning_curves
-from turret.experiments.config import RunConfig
 from turret.nn.structured import StructuredConfig
+from turret.persist.config import RunConfig
 from turret.transfer.config import TransferConfig
 
 

@@ -19,10 +19,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from turret.algos.loading import ZOO_DIR, resolve_source  # noqa: F401 (re-exported)
 from turret.analysis.metrics import final_return, read_curve
 from turret.errors import CheckpointError
 
-ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
 _FILES = ("model.safetensors", "model.json", "metrics.csv")
 
 
@@ -35,24 +35,6 @@ def list_zoo() -> list[dict[str, Any]]:
         for d in sorted(ZOO_DIR.iterdir())
         if (d / "zoo.json").is_file()
     ]
-
-
-def resolve_source(source: str) -> Path:
-    """A source's directory: a run directory, or a shipped zoo policy by name.
-
-    Raises:
-        CheckpointError: neither exists.
-    """
-    path = Path(source)
-    if path.is_dir():
-        return path
-    if (ZOO_DIR / source).is_dir():
-        return ZOO_DIR / source
-    zoo = sorted(p.name for p in ZOO_DIR.iterdir() if p.is_dir()) if ZOO_DIR.is_dir() else []
-    raise CheckpointError(
-        f"source {source!r} is neither a run directory nor a zoo policy; pass the run "
-        f"directory of a `turret train --method turret` run or one of: {', '.join(zoo) or '(none)'}."
-    )
 
 
 def network_preset(meta: dict[str, Any]) -> str | None:

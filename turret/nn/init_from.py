@@ -25,9 +25,15 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from torch import nn
 
 from turret.errors import CheckpointError
-from turret.nn.structured import TurretPolicy
+
+
+def _is_structured(policy: Any) -> bool:
+    """A ``TurretPolicy`` (checked by its parts: this module is imported by it)."""
+    parts = ("actor", "critic", "log_std", "obs_normalizer", "shared_representation")
+    return all(hasattr(policy, name) for name in parts)
 
 
 def _source_tensor(source_state: dict, key: str, shared: bool) -> torch.Tensor | None:
@@ -38,11 +44,11 @@ def _source_tensor(source_state: dict, key: str, shared: bool) -> torch.Tensor |
     return None
 
 
-def initialise_from(target: TurretPolicy, source: Any) -> dict[str, Any]:
+def initialise_from(target: nn.Module, source: Any) -> dict[str, Any]:
     """Copies ``source``'s weights into ``target`` where they fit; returns the report.
 
     Args:
-        target: The policy to initialise (in place).
+        target: The ``TurretPolicy`` to initialise (in place).
         source: A ``TurretPolicy``, or a transfer run's policy (its ``target`` is used).
 
     Returns:
@@ -51,9 +57,9 @@ def initialise_from(target: TurretPolicy, source: Any) -> dict[str, Any]:
     Raises:
         CheckpointError: the source is not a structured policy, or no weight fits.
     """
-    if not isinstance(source, TurretPolicy):
+    if not _is_structured(source):
         source = getattr(source, "target", source)  # a transfer run's target network
-    if not isinstance(source, TurretPolicy):
+    if not _is_structured(source):
         raise CheckpointError(
             f"--init-from needs a structured policy (`turret train --method turret` or a zoo "
             f"entry); got a {type(source).__name__}."

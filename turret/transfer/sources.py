@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from turret.algos.loading import resolve_source
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.errors import CheckpointError, ConfigError
-from turret.experiments.zoo import resolve_source
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
@@ -16,7 +16,7 @@ def load_source(source: str) -> tuple[TurretPolicy, dict]:
     Raises:
         CheckpointError: missing or corrupt checkpoint, or not a structured policy.
     """
-    from turret.experiments.checkpoint import load_policy
+    from turret.algos.loading import load_policy
 
     path = resolve_source(source)
     policy, meta = load_policy(path)

@@ -8,9 +8,10 @@ missing, truncated or corrupted pair raises ``CheckpointError`` on load. Both fi
 written to a temporary name, synced and renamed into place (``os.replace``), so a crash
 never leaves a half-written file under the final name.
 
-``save_policy`` / ``load_policy`` use the same format for a policy alone; the JSON carries
-the method name, the model config and the env's shapes, so ``load_policy(path)`` rebuilds
-the network with nothing else (as brax's ``checkpoint.load_policy``).
+``save_policy`` writes the same format for a policy alone; the JSON carries the method
+name, the model config and the env's shapes, so ``turret.algos.loading.load_policy(path)``
+rebuilds the network with nothing else (as brax's ``checkpoint.load_policy``). This module
+is persistence only: it imports nothing of ``turret`` but ``errors`` and ``persist``.
 """
 
 from __future__ import annotations
@@ -193,8 +194,8 @@ def save_policy(stem: str | os.PathLike, policy: nn.Module, meta: dict[str, Any]
 
 def policy_meta(method: str, model_config: Any, env_info: Any, obs_mode: str) -> dict[str, Any]:
     """What ``load_policy`` needs to rebuild a policy, plus the code version."""
-    from turret.experiments.config import to_dict
-    from turret.experiments.run_dir import code_version
+    from turret.persist.config import to_dict
+    from turret.persist.provenance import code_version
 
     morphology = env_info.morphology
     return {
@@ -210,61 +211,3 @@ def policy_meta(method: str, model_config: Any, env_info: Any, obs_mode: str) ->
         },
         "code_version": code_version(),
     }
-
-
-def _resolve_policy_stem(path: str | os.PathLike) -> Path:
-    path = Path(path)
-    if path.is_dir():
-        return path / "model"
-    return checkpoint_paths(path)[1].with_suffix("")
-
-
-def load_policy(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
-    """Rebuilds a saved policy from its files alone; returns ``(policy, meta)``.
-
-    Args:
-        path: A run directory (its ``model.*``), a checkpoint stem, or either file's path.
-
-    Raises:
-        CheckpointError: missing/corrupt files or weights that do not fit the network.
-    """
-    from turret.algos.policy import EnvInfo, get_method
-    from turret.experiments.config import from_dict
-
-    state, meta = load_checkpoint(_resolve_policy_stem(path))
-    try:
-        spec = get_method(meta["method"])
-        model_cfg = from_dict(spec.config_cls, meta["model_config"])
-        env = meta["env"]
-    except KeyError as e:
-        raise CheckpointError(f"checkpoint {path} lacks {e}; it is not a policy checkpoint") from e
-    morphology = _morphology(env) if spec.obs_mode == "graph" else None
-    info = EnvInfo(
-        env["env_id"],
-        tuple(env["obs_shape"]),
-        int(env["action_dim"]),
-        morphology,
-        dict(env.get("env_kwargs", {})),
-    )
-    policy = spec.factory(info, model_cfg)
-    try:
-        policy.load_state_dict(state["policy"], strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"weights in {path} do not fit method {spec.name!r}: {e}") from e
-    policy.eval()
-    return policy, meta
-
-
-def _morphology(env: dict[str, Any]) -> Any:
-    """The env's morphology: from the JSON if ``Morphology.from_dict`` exists, else the env."""
-    from turret.envs.morphology import Morphology
-
-    if env.get("morphology") is not None and hasattr(Morphology, "from_dict"):
-        return Morphology.from_dict(env["morphology"])
-    from turret.algos.vec_env import make_env
-
-    made = make_env(env["env_id"], env.get("obs_mode", "graph"), env.get("env_kwargs"))
-    try:
-        return made.unwrapped.morphology
-    finally:
-        made.close()

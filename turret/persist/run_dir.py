@@ -20,79 +20,20 @@ uninterrupted run.
 from __future__ import annotations
 
 import csv
-import functools
 import io
 import json
 import logging
 import math
 import os
 import socket
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
 from turret.errors import CheckpointError, ConfigError
-from turret.experiments.checkpoint import atomic_write_bytes, atomic_write_json, checkpoint_paths
+from turret.persist.checkpoint import atomic_write_bytes, atomic_write_json, checkpoint_paths
 
 log = logging.getLogger(__name__)
-
-
-#: Libraries whose versions change results for the same seed (physics, numerics).
-RECORDED_LIBRARIES = ("mujoco", "gymnasium", "numpy", "torch")
-
-
-def library_versions() -> dict[str, str | None]:
-    """``{name: installed version or None}`` of ``RECORDED_LIBRARIES``.
-
-    The same seed gives different returns under mujoco 4.0.1 and 4.1.0, so every run and
-    checkpoint records these next to the code version (``constraints.txt`` pins them).
-    """
-    from importlib import metadata
-
-    versions = {}
-    for name in RECORDED_LIBRARIES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
-    return versions
-
-
-@functools.cache
-def code_version() -> dict[str, Any]:
-    """``{"turret": version, "git_commit": sha or None, "git_dirty": bool or None,
-    "libraries": library_versions()}``."""
-    import turret
-
-    root = Path(turret.__file__).resolve().parent.parent
-    commit = dirty = None
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout
-        dirty = bool(status.strip())
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return {
-        "turret": turret.__version__,
-        "git_commit": commit,
-        "git_dirty": dirty,
-        "libraries": library_versions(),
-    }
 
 
 def config_differences(saved: Any, given: Any, prefix: str = "", defaults: Any = None) -> list[str]:
