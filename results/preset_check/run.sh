@@ -15,6 +15,7 @@ for job in "${jobs[@]}"; do
   IFS=: read -r env preset seed <<< "$job"
   d=$OUT/${env}__${preset}__s$seed
   [ -f "$d/FINISHED" ] && continue
+  [ -d "$d" ] && [ ! -f "$d/config.json" ] && rm -rf "$d"  # nothing of a run in it yet
   extra=(); [ -f "$d/config.json" ] && extra=(--resume)
   .venv/bin/turret train --env "$env" --method turret --model.preset "$preset" \
     --total-timesteps 300000 --seed "$seed" --run-dir "$d" --torch-threads 1 --env-threads 1 \
