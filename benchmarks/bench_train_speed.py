@@ -8,7 +8,8 @@ Centipede-12) it measures, in one process and one after the other:
    (SPEC §5 otherwise). Variants: SB3's MLP PPO on the flat observation (the reference),
    the project's MLP ``ppo``, the structured network's presets ``paper`` and ``lean``
    (the default), each option of ``lean`` alone on top of ``paper``, ``lean`` with fewer
-   GAT layers, and ``lean`` with the PPO-side trade-offs (5 epochs; minibatch 256). The
+   GAT layers, and ``lean`` with the PPO-side trade-offs (5 epochs; minibatch 256);
+   ``--transfer`` adds ``turret-transfer`` from the zoo's Centipede-4 and -6. The
    table gives env steps/s over the whole run (env construction included, as for SB3),
    rollout and PPO-epoch seconds per update, and the ratio to SB3.
 2. The networks themselves (skip with ``--no-network``): for ``paper`` and ``lean`` the
@@ -41,6 +42,7 @@ from turret.algos.ppo import train
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import PPOConfig, RunConfig
 from turret.persist.provenance import library_versions
+from turret.transfer.config import TransferConfig
 
 NUM_ENVS = 4
 """The goal's setting (the speed issue): 2048 steps per update over 4 envs."""
@@ -75,7 +77,21 @@ VARIANTS: dict[str, tuple[str, StructuredConfig | None, PPOConfig]] = {
 }
 
 
-def measure(env: str, method: str, model: StructuredConfig | None, ppo: PPOConfig, updates: int):
+#: The shipped sources ``--transfer`` uses, as in ``turret demo``.
+TRANSFER_SOURCES = ("Centipede-4", "Centipede-6")
+#: ``--transfer`` adds these: the transfer from the zoo's sources, with each target preset
+#: (while ``p < 1`` the frozen ``paper`` sources run too).
+TRANSFER_VARIANTS = {
+    f"turret-transfer ({preset} target)": (
+        "turret-transfer",
+        TransferConfig(sources=TRANSFER_SOURCES, target=StructuredConfig(preset=preset)),
+        PPOConfig(),
+    )
+    for preset in ("lean", "paper")
+}
+
+
+def measure(env: str, method: str, model, ppo: PPOConfig, updates: int):
     """``(steps/s, rollout seconds per update, optimise seconds per update)``."""
     with tempfile.TemporaryDirectory() as tmp:
         cfg = RunConfig(
@@ -101,7 +117,7 @@ def training_table(envs: list[str], variants: list[str], updates: int) -> list[d
         print(f"| {env} | SB3 PPO (MLP) | {sb3:,.0f} | | | 1.000 |", flush=True)
         results.append({"env": env, "variant": "SB3 PPO (MLP)", "steps_per_s": sb3})
         for name in variants:
-            method, model, ppo = VARIANTS[name]
+            method, model, ppo = {**VARIANTS, **TRANSFER_VARIANTS}[name]
             sps, roll, opt = measure(env, method, model, ppo, updates)
             print(
                 f"| {env} | {name} | {sps:,.0f} | {roll:.2f} | {opt:.2f} | {sps / sb3:.3f} |",
@@ -139,6 +155,7 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=2, help="PPO updates per training run")
     p.add_argument("--envs", nargs="+", default=["Hopper", "Centipede-8", "Centipede-12"])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--transfer", action="store_true", help="also time turret-transfer")
     p.add_argument("--no-network", action="store_true", help="skip the network measurements")
     p.add_argument("--json", type=Path, default=None, help="also write every number here")
     args = p.parse_args()
@@ -149,7 +166,9 @@ def main() -> None:
     ))  # fmt: skip
     results = {
         "libraries": versions,
-        "training": training_table(args.envs, args.variants, args.updates),
+        "training": training_table(
+            args.envs, [*args.variants, *(TRANSFER_VARIANTS if args.transfer else ())], args.updates
+        ),
     }
     if not args.no_network:
         results["networks"] = network_report(args.envs, batch=64)
