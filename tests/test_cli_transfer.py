@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_transfer import SMALL, _save_source
+from test_transfer import SMALL, SMALL_LEAN, _save_source
 
 from turret.algos.ppo import TIME_COLUMNS, train
 from turret.analysis.omega import rollout_omega
@@ -43,19 +43,25 @@ def _kill_at(update):
     return callback
 
 
-def _transfer_run(run_dir, sources, total=256, resume=False, weighting="distance", callback=None):
+def _transfer_run(
+    run_dir, sources, total=256, resume=False, weighting="distance", callback=None, target=SMALL
+):
     cfg = RunConfig(
         env="Centipede-3", method="turret-transfer", total_timesteps=total, seed=3, num_envs=4,
         run_dir=run_dir, resume=resume, checkpoint_every=1, ppo=TINY_PPO,
     )  # fmt: skip
-    model = TransferConfig(sources=sources, target=SMALL, weighting=weighting, perf_max_steps=5)
+    model = TransferConfig(sources=sources, target=target, weighting=weighting, perf_max_steps=5)
     return train(cfg, model, callback)
 
 
-@pytest.mark.parametrize("weighting", ["distance", "performance"])
-def test_transfer_logs_p_and_omega_and_resumes_exactly(tmp_path, two_sources, weighting):
+@pytest.mark.parametrize(
+    ("weighting", "target"),
+    [("distance", SMALL), ("performance", SMALL), ("distance", SMALL_LEAN)],
+    ids=["distance-paper", "performance-paper", "distance-lean"],
+)
+def test_transfer_logs_p_and_omega_and_resumes_exactly(tmp_path, two_sources, weighting, target):
     full = tmp_path / "full"
-    _transfer_run(full, two_sources, weighting=weighting)
+    _transfer_run(full, two_sources, weighting=weighting, target=target)
     rows = _rows(full)
     assert [float(r["transfer/p"]) for r in rows] == [0.0, 0.5, 1.0, 1.0]
     first = rows[0]
@@ -67,8 +73,8 @@ def test_transfer_logs_p_and_omega_and_resumes_exactly(tmp_path, two_sources, we
     # killed after two updates, then resumed: the same metrics, row for row
     part = tmp_path / "part"
     with pytest.raises(_KilledError):
-        _transfer_run(part, two_sources, weighting=weighting, callback=_kill_at(3))
-    _transfer_run(part, two_sources, resume=True, weighting=weighting)
+        _transfer_run(part, two_sources, weighting=weighting, callback=_kill_at(3), target=target)
+    _transfer_run(part, two_sources, resume=True, weighting=weighting, target=target)
     assert _rows(part) == rows
 
 
