@@ -220,11 +220,14 @@ def test_non_finite_loss_is_reported(tmp_path):
         train(tiny(tmp_path / "run", method="test-nan-value"))
 
 
-def test_flat_adam_matches_torch_adam_with_clipping():
+@pytest.mark.parametrize("path", ["numpy", "torch"])
+def test_flat_adam_matches_torch_adam_with_clipping(path):
     torch.manual_seed(0)
     a, b = MLPPolicy((4,), 2), MLPPolicy((4,), 2)
     b.load_state_dict(a.state_dict())
     flat = FlatAdam(a, lr=1e-2, eps=1e-5, max_grad_norm=0.5)
+    if path == "torch":  # the arithmetic a GPU's buffers get, here on the CPU
+        flat._arrays = None
     ref = torch.optim.Adam(b.parameters(), lr=1e-2, eps=1e-5, foreach=False)
     for i in range(5):
         flat.set_lr(1e-2 / (i + 1))

@@ -56,7 +56,11 @@ class FlatAdam:
         self.exp_avg = torch.zeros_like(self.flat)
         self.exp_avg_sq = torch.zeros_like(self.flat)
         buffers = (self.flat, self.grad, self.exp_avg, self.exp_avg_sq, torch.zeros_like(self.flat))
-        self._arrays = [t.numpy() for t in buffers]  # views: the tensors stay the state
+        # numpy views where the buffers live on the CPU (the tensors stay the state); on a
+        # GPU the same arithmetic runs as torch ops (``_step_torch``).
+        on_cpu = self.flat.device.type == "cpu"
+        self._arrays = [t.numpy() for t in buffers] if on_cpu else None
+        self._tmp = buffers[-1]
 
     def set_lr(self, lr: float) -> None:
         self.lr = lr
@@ -80,6 +84,8 @@ class FlatAdam:
         """
         if self.params[0].grad is None or self.params[0].grad.data_ptr() != self.grad.data_ptr():
             raise RuntimeError("a parameter's .grad was replaced; FlatAdam needs in-place grads")
+        if self._arrays is None:
+            return self._step_torch()
         flat, grad, exp_avg, exp_avg_sq, tmp = self._arrays
         norm = math.sqrt(float(np.dot(grad, grad)))
         if not math.isfinite(norm):
@@ -101,6 +107,28 @@ class FlatAdam:
         np.divide(exp_avg, tmp, out=tmp)
         tmp *= step_size
         flat -= tmp
+        return norm
+
+    def _step_torch(self) -> float:
+        """``step``'s arithmetic in torch ops, for buffers that numpy cannot view."""
+        flat, grad, exp_avg, exp_avg_sq, tmp = (
+            self.flat, self.grad, self.exp_avg, self.exp_avg_sq, self._tmp
+        )  # fmt: skip
+        norm = math.sqrt(float(torch.dot(grad, grad)))
+        if not math.isfinite(norm):
+            return norm
+        grad.mul_(min(1.0, self.max_grad_norm / (norm + 1e-6)))
+        beta1, beta2 = self.betas
+        self.steps += 1
+        torch.sub(grad, exp_avg, out=tmp).mul_(1 - beta1)
+        exp_avg.add_(tmp)
+        exp_avg_sq.mul_(beta2)
+        torch.mul(grad, grad, out=tmp).mul_(1 - beta2)
+        exp_avg_sq.add_(tmp)
+        step_size = self.lr / (1 - beta1**self.steps)
+        torch.sqrt(exp_avg_sq, out=tmp).div_(math.sqrt(1 - beta2**self.steps)).add_(self.eps)
+        torch.div(exp_avg, tmp, out=tmp).mul_(step_size)
+        flat.sub_(tmp)
         return norm
 
     def state_dict(self) -> dict[str, Any]:

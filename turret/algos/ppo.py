@@ -108,10 +108,12 @@ def train(
     lock = None
     try:
         info = env_info_of(envs, cfg.env, cfg.env_kwargs_dict)
+        device = resolve_device(cfg.device)
         policy = build_policy(spec, info, model_cfg)
         # --init-from before the run directory exists: a bad source creates nothing. When a
         # checkpoint is resumed below, it overrides these weights.
         init_report = initialise_policy(policy, spec, cfg.init_from) if cfg.init_from else None
+        policy.to(device)  # before FlatAdam, which makes the parameters views of one buffer
         full_config, compare = run_config_dict(cfg, spec, model_cfg)
         defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(model_cfg))}
         run = RunDir.prepare(
@@ -159,12 +161,12 @@ def train(
         log.info("%s is already complete (%d updates)", run.path, progress["update"])
 
     T, E = cfg.steps_per_env, cfg.num_envs
-    obs_buf = torch.zeros((T, E, *envs.obs_shape))
+    obs_buf = torch.zeros((T, E, *envs.obs_shape), device=device)
     next_obs_buf = torch.zeros_like(obs_buf)
-    actions_buf = torch.zeros((T, E, envs.action_dim))
-    rewards_buf = torch.zeros((T, E))
-    terminated_buf = torch.zeros((T, E), dtype=torch.bool)
-    dones_buf = torch.zeros((T, E), dtype=torch.bool)
+    actions_buf = torch.zeros((T, E, envs.action_dim), device=device)
+    rewards_buf = torch.zeros((T, E), device=device)
+    terminated_buf = torch.zeros((T, E), dtype=torch.bool, device=device)
+    dones_buf = torch.zeros((T, E), dtype=torch.bool, device=device)
     env_obs = torch.from_numpy(envs.obs)  # shares memory with the envs' buffer
     meta = policy_meta(spec.name, model_cfg, info, spec.obs_mode)
 
@@ -196,7 +198,7 @@ def train(
                     obs_buf[t] = env_obs
                     action = policy.distribution(obs_buf[t]).sample()
                     actions_buf[t] = action
-                    step = envs.step(action.numpy())
+                    step = envs.step(action.cpu().numpy())
                     next_obs_buf[t] = torch.from_numpy(step.next_obs)
                     done_np = step.terminated | step.truncated
                     dones = torch.from_numpy(done_np)
@@ -235,7 +237,7 @@ def train(
             batch += () if b_aux is None else (b_aux,)
             stats, grad_norms = [], []
             for epoch in range(p.update_epochs):
-                perm = torch.randperm(T * E)
+                perm = torch.randperm(T * E).to(device)  # drawn on the CPU on every device
                 shuffled = [x[perm] for x in batch]
                 epoch_kl = []
                 for start in range(0, T * E, p.minibatch_size):
@@ -392,7 +394,12 @@ def training_state(
         "optimizer": optimizer.state_dict(),
         "reward_scaler": reward_scaler.state_dict(),
         "envs": envs.state_dict(),
-        "rng": {"torch": torch.get_rng_state(), "numpy": list(np.random.get_state())},
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "numpy": list(np.random.get_state()),
+            # the action noise of a policy on a GPU comes from that device's generator
+            **({"cuda": torch.cuda.get_rng_state()} if _on_cuda(policy) else {}),
+        },
         "progress": progress,
     }
 
@@ -411,7 +418,31 @@ def restore_training_state(
     envs.load_state_dict(state["envs"])
     torch.set_rng_state(state["rng"]["torch"])
     np.random.set_state(tuple(state["rng"]["numpy"]))
+    if "cuda" in state["rng"] and _on_cuda(policy):
+        torch.cuda.set_rng_state(state["rng"]["cuda"])
     return state["progress"]
+
+
+def _on_cuda(policy: nn.Module) -> bool:
+    return next(policy.parameters()).device.type == "cuda"
+
+
+def resolve_device(name: str) -> torch.device:
+    """``--device``: ``cpu``, ``cuda``, or ``auto`` (cuda where torch sees a GPU).
+
+    Raises:
+        ConfigError: ``cuda`` asked for where torch sees no GPU.
+    """
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"--device cuda: torch {torch.__version__} sees no CUDA GPU here (a CPU build, or "
+            "no driver); use --device cpu, or auto to take a GPU only where there is one"
+        )
+    if name not in ("cpu", "cuda"):
+        raise ConfigError(f"--device must be cpu, cuda or auto, got {name!r}")
+    return torch.device(name)
 
 
 def make_vec_env(cfg: RunConfig, spec: MethodSpec) -> VecEnv:

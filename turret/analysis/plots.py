@@ -72,3 +72,58 @@ def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: 
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
     return _save(fig, out)
+
+
+def plot_task_curves(
+    tasks: Mapping[str, Mapping[str, Sequence[str | Path]]], out: str | Path, points: int = 200
+) -> Path:
+    """The paper's Fig. 3 layout: one panel per task, one line per method (mean over its
+    runs, shaded +- std), against env steps. ``tasks``: ``{task: {label: [run_dir]}}``."""
+    n = len(tasks)
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.8), dpi=120, squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    labels = list(dict.fromkeys(lb for groups in tasks.values() for lb in groups))
+    for ax, (task, groups) in zip(axes[0], tasks.items(), strict=True):
+        for label, dirs in groups.items():
+            curves = [c for c in (read_curve(d) for d in dirs) if len(c[0])]
+            if not curves:
+                continue
+            grid = np.linspace(min(s[0] for s, _ in curves), max(s[-1] for s, _ in curves), points)
+            values = on_grid(curves, grid)
+            with np.errstate(all="ignore"):
+                mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+            color = colors[labels.index(label) % len(colors)]
+            ax.plot(grid, mean, color=color, label=f"{label} (n={len(curves)})")
+            ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("episodic return")
+    return _save(fig, out)
+
+
+def plot_intervals(
+    tasks: Mapping[str, Mapping[str, Mapping[str, tuple[float, float, float]]]], out: str | Path
+) -> Path:
+    """IQM and 95% CI of each method, one row of panels per task and one panel per metric.
+    ``tasks``: ``{task: {label: {metric: (iqm, low, high)}}}``."""
+    metrics = list(dict.fromkeys(m for g in tasks.values() for v in g.values() for m in v))
+    rows = len(tasks)
+    height = max(1.8, 0.45 * max(len(g) for g in tasks.values()) + 1.0)
+    fig, axes = plt.subplots(
+        rows, len(metrics), figsize=(3.6 * len(metrics), height * rows), dpi=120, squeeze=False
+    )
+    for r, (task, groups) in enumerate(tasks.items()):
+        labels = list(groups)
+        for c, metric in enumerate(metrics):
+            ax = axes[r][c]
+            for i, label in enumerate(labels):
+                mid, lo, hi = groups[label].get(metric, (np.nan,) * 3)
+                ax.plot([lo, hi], [i, i], lw=6, alpha=0.5, solid_capstyle="butt")
+                ax.plot([mid], [i], "k|", ms=12)
+            ax.set_yticks(range(len(labels)), labels if c == 0 else [""] * len(labels))
+            ax.set_ylim(-0.7, len(labels) - 0.3)
+            ax.set_title(f"{task}: {metric} (IQM)", fontsize=9)
+            ax.grid(axis="x", alpha=0.3)
+    return _save(fig, out)

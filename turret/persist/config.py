@@ -14,7 +14,7 @@ import math
 import types
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from turret.errors import ConfigError
 
@@ -93,6 +93,8 @@ class RunConfig:
     """Threads stepping the envs; 0 = measure 1 vs several at the start and keep the faster (MuJoCo releases the GIL in mj_step, which pays for heavy robots). Never changes results."""
     torch_threads: int = 1
     """torch intra-op threads, and numpy's BLAS threads during training (1 is fastest for small networks on few cores)."""
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    """Where the networks train: cpu (fastest for these small networks with few envs), cuda, or auto (cuda if torch sees a GPU). Environments always step on the CPU. A run may resume on another device; its numbers then differ from an uninterrupted run's in the last bits (other kernels, another sampling RNG)."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
 
@@ -102,6 +104,7 @@ class RunConfig:
         "resume",
         "checkpoint_every",
         "env_threads",
+        "device",
     )
 
     @property

@@ -112,6 +112,29 @@ class RunLock:
         self._file = f
         return self
 
+    @staticmethod
+    def holder(run_dir: str | Path) -> dict[str, Any] | None:
+        """Who trains in ``run_dir`` now (``{"pid", "host", "since"}``), or None when no
+        live process holds its lock (no lock file, or a stale one)."""
+        path = Path(run_dir) / ".lock"
+        try:
+            import fcntl
+
+            f = open(path)  # noqa: SIM115 (closed below)
+        except (ImportError, OSError):
+            return None
+        try:
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            text = f.read().strip()
+            try:
+                return json.loads(text)
+            except json.JSONDecodeError:
+                return {"holder": text or "unknown"}
+        finally:
+            f.close()  # also drops the shared lock taken above, if it was taken
+        return None
+
     def release(self) -> None:
         """Deletes the lock file and releases the lock (idempotent)."""
         if self._file is None:

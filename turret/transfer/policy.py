@@ -285,7 +285,7 @@ class TransferPolicy(nn.Module):
             return self.target.distribution(obs)
         mean, _, omega = self.mixed_outputs(obs, critic=False)
         if not self.training:  # rollout statistics for training_metrics
-            self._omega_sum += omega.detach().sum(0).double()
+            self._omega_sum += omega.detach().sum(0).double().cpu()
             self._entropy_sum += float(entropy(omega.detach()).sum())
             self._omega_count += omega.shape[0]
         return Normal(mean, self.target.log_std.exp().expand_as(mean))
@@ -315,18 +315,18 @@ class TransferPolicy(nn.Module):
         if self._eval_env is None:
             self._eval_env = turret.make(self.env_id, obs_mode="graph", **self.env_kwargs)
         returns = []
-        S = len(self.sources)
+        S, device = len(self.sources), self.p.device
         for i in range(S):
-            one_hot = torch.zeros(1, S)
+            one_hot = torch.zeros(1, S, device=device)
             one_hot[0, i] = 1.0
             total = 0.0
             for e in range(self.cfg.perf_episodes):
                 seed = int(self.perf_evaluations) * 1000 + i * self.cfg.perf_episodes + e
                 obs, _ = self._eval_env.reset(seed=seed)
                 for _ in range(self.cfg.perf_max_steps):
-                    x = torch.from_numpy(obs).unsqueeze(0)
+                    x = torch.from_numpy(obs).unsqueeze(0).to(device)
                     mean, _, _ = self.mixed_outputs(x, omega=one_hot, critic=False)
-                    obs, r, term, trunc, _ = self._eval_env.step(mean[0].numpy())
+                    obs, r, term, trunc, _ = self._eval_env.step(mean[0].cpu().numpy())
                     total += float(r)
                     if term or trunc:
                         break

@@ -1,0 +1,181 @@
+"""``turret experiment``: specs plan or fail before any run, grids resume, backends agree."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from turret.algos.ppo import TIME_COLUMNS
+from turret.errors import CheckpointError, ConfigError, UnknownEnvError
+from turret.experiments.runner import run_grid, run_state
+from turret.experiments.spec import SCALES, list_specs, load_spec, plan
+
+SPEC = """
+name = "tiny"
+about = "two PPO seeds on Hopper"
+scratch = "ppo"
+[[tasks]]
+target = "{target}"
+sources = [{sources}]
+[methods.ppo]
+method = "{method}"
+[scales.smoke]
+total_timesteps = {steps}
+seeds = [1, 2]
+run = {{ num_envs = 2, checkpoint_every = 1, ppo = {{ steps_per_update = 64, num_minibatches = 2, update_epochs = 2 }} }}
+"""
+
+
+def _spec(tmp_path: Path, target="Hopper", method="ppo", sources="", steps=6 * 64) -> Path:
+    path = tmp_path / "tiny.toml"
+    path.write_text(SPEC.format(target=target, method=method, sources=sources, steps=steps))
+    return path
+
+
+def _metrics(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "metrics.csv").open(newline="") as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLUMNS} for r in csv.DictReader(f)]
+
+
+def _grid_metrics(out: Path) -> dict[str, list[dict[str, str]]]:
+    return {
+        p.parent.name + "/" + p.name: _metrics(p) for p in sorted(out.glob("*/*__s*")) if p.is_dir()
+    }
+
+
+@pytest.mark.parametrize("name", list_specs())
+def test_every_shipped_spec_plans_at_every_scale(name, tmp_path):
+    spec = load_spec(name)
+    assert set(spec.scales) == set(SCALES)
+    for scale in SCALES:
+        runs = plan(spec, scale, tmp_path)
+        keys = [r.key for r in runs]
+        assert len(keys) == len(set(keys)) > 0
+        assert all(Path(r.run.run_dir) == tmp_path / r.key for r in runs)
+    smoke = plan(spec, "smoke", tmp_path)
+    assert max(r.total_steps for r in smoke) <= 256  # CI-sized
+    assert min(r.total_steps for r in plan(spec, "paper", tmp_path)) >= 10_000_000
+    assert {r.seed for r in plan(spec, "paper", tmp_path)} == {1, 2, 3, 4, 5}
+
+
+def test_transfer_methods_get_the_tasks_sources():
+    runs = plan(load_spec("morphology-transfer"), "paper", "out")
+    by_task = {r.task: r.model.sources for r in runs if r.run.method == "turret-transfer"}
+    assert by_task == {
+        "Walker2d": ("Hopper", "Centipede-4"),
+        "Centipede-8": ("HalfCheetah", "Ant"),
+        "Humanoid": ("HalfCheetah", "Ant"),
+    }
+    ablation = {r.label: r.model for r in plan(load_spec("ablations"), "smoke", "out")}
+    assert ablation["wo-attention"].target.propagation == "mean"
+    assert ablation["wo-distance"].weighting == "performance"
+    assert ablation["turret-transfer"].target.preset == "paper"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"method": "nervenett"}, ConfigError, "unknown method 'nervenett'"),
+        ({"target": "Centipod-8"}, UnknownEnvError, "unknown env id 'Centipod-8'"),
+        ({"sources": '"Centipede-44"'}, CheckpointError, "source 'Centipede-44'"),
+    ],
+)
+def test_a_spec_with_an_unknown_name_fails_before_any_run(tmp_path, kwargs, error, match):
+    spec = load_spec(_spec(tmp_path, **kwargs))
+    out = tmp_path / "out"
+    with pytest.raises(error, match=match):
+        plan(spec, "smoke", out)
+    assert not out.exists()
+
+
+def test_a_misspelt_key_or_scale_is_named(tmp_path):
+    path = _spec(tmp_path)
+    path.write_text(path.read_text().replace("seeds =", "sedes ="))
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['sedes'\]"):
+        load_spec(path)
+    with pytest.raises(ConfigError, match="has no scale 'paper'"):
+        plan(load_spec(_spec(tmp_path)), "paper", tmp_path)
+    with pytest.raises(ConfigError, match="unknown experiment 'size-transfr'"):
+        load_spec("size-transfr")
+
+
+def test_the_smoke_scale_runs_end_to_end_and_a_rerun_skips_it(tmp_path):
+    out = tmp_path / "grid"
+    runs = plan(load_spec("size-transfer"), "smoke", out)
+    results = run_grid(runs, workers=2)
+    assert [r["status"] for r in results] == ["finished"] * 3
+    assert {run_state(r) for r in runs} == {"finished"}
+    before = _grid_metrics(out)
+    assert sorted(before) == sorted(
+        f"Centipede-12/{m}__s1" for m in ("ppo", "turret", "turret-transfer")
+    )
+    assert all(len(rows) == 2 for rows in before.values())
+    again = run_grid(runs, workers=2)
+    assert [r["status"] for r in again] == ["skipped"] * 3
+    assert _grid_metrics(out) == before
+
+
+def test_a_run_with_another_config_stops_the_grid_before_it_starts(tmp_path):
+    out = tmp_path / "grid"
+    spec = load_spec(_spec(tmp_path, steps=2 * 64))
+    run_grid(plan(spec, "smoke", out), workers=1)
+    # a longer budget is another run too: the learning-rate schedule depends on it
+    with pytest.raises(ConfigError, match=r"total_timesteps: 128 \(saved\) vs 256 \(given\)"):
+        run_grid(plan(load_spec(_spec(tmp_path, steps=4 * 64)), "smoke", out), workers=1)
+    path = _spec(tmp_path, steps=2 * 64)
+    path.write_text(path.read_text().replace("update_epochs = 2", "update_epochs = 3"))
+    with pytest.raises(ConfigError, match=r"ppo.update_epochs: 2 \(saved\) vs 3 \(given\)"):
+        run_grid(plan(load_spec(path), "smoke", out), workers=1)
+
+
+def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
+    out = tmp_path / "grid"
+    runs = plan(load_spec(_spec(tmp_path, steps=2 * 64)), "smoke", out)
+    blocker = Path(runs[0].run.run_dir)
+    blocker.mkdir(parents=True)
+    (blocker / "stray.txt").write_text("not a run")  # train refuses a non-empty new directory
+    results = run_grid(runs, workers=1)
+    assert results[0]["status"] == "failed" and "not empty" in results[0]["error"]
+    assert results[1]["status"] == "finished"
+
+
+def test_a_killed_grid_restarted_matches_an_uninterrupted_one(tmp_path):
+    spec_path = _spec(tmp_path, steps=30 * 64)
+    clean = tmp_path / "clean"
+    run_grid(plan(load_spec(spec_path), "smoke", clean), workers=2)
+
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "turret.cli", "experiment", str(spec_path), "--out", str(killed)]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    first = killed / "Hopper" / "ppo__s1" / "metrics.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if first.is_file() and len(first.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the grid ended before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its workers, mid-run
+    proc.wait()
+    assert len(first.read_text().splitlines()) < 1 + 30  # it was stopped part way
+    results = run_grid(plan(load_spec(spec_path), "smoke", killed), workers=2)
+    assert {r["status"] for r in results} == {"finished"}
+    assert _grid_metrics(killed) == _grid_metrics(clean)
+
+
+def test_the_cli_lists_the_plan_and_its_states(tmp_path, capsys):
+    from turret.cli import main
+
+    out = tmp_path / "grid"
+    main(["experiment", str(_spec(tmp_path, steps=2 * 64)), "--out", str(out), "--dry-run"])
+    text = capsys.readouterr().out
+    assert "2 runs, 256 env steps in all; 0 finished, 0 to resume, 2 new" in text
+    assert "new      Hopper/ppo__s1" in text and not out.exists()

@@ -1,0 +1,120 @@
+"""``turret report``: rliable's statistics on hand-checkable runs, and run states."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rliable import library as rly
+from rliable import metrics as rly_metrics
+
+from turret.analysis.report import (
+    REPS,
+    discover,
+    iqm_ci,
+    task_table,
+    time_to_threshold,
+    write_report,
+)
+from turret.persist.run_dir import RunLock
+
+
+def _fake_run(root: Path, task: str, label: str, seed: int, returns, total=None, per_update=100):
+    """A run directory with ``returns`` logged at steps 100, 200, ... (no training)."""
+    path = root / task / f"{label}__s{seed}"
+    path.mkdir(parents=True)
+    steps = per_update * np.arange(1, len(returns) + 1)
+    total = total if total is not None else int(steps[-1])
+    lines = ["global_step,update,charts/episodic_return"]
+    lines += [f"{s},{i + 1},{r}" for i, (s, r) in enumerate(zip(steps, returns, strict=True))]
+    (path / "metrics.csv").write_text("\n".join(lines) + "\n")
+    run = {
+        "env": task,
+        "seed": seed,
+        "total_timesteps": total,
+        "ppo": {"steps_per_update": per_update},
+    }
+    (path / "config.json").write_text(json.dumps({"run": run, "method": label}))
+    (path / "model.json").write_text(json.dumps({"global_step": int(steps[-1])}))
+    return path
+
+
+def test_iqm_by_hand_and_as_rliable_computes_it():
+    scores = np.array([1.0, 2, 3, 4, 5, 6, 7, 100])
+    point, lo, hi = iqm_ci(scores)
+    assert point == pytest.approx((3 + 4 + 5 + 6) / 4)  # the middle half; 100 is ignored
+    fixed = np.random.default_rng(3).normal(size=(10, 1))
+    np.random.seed(0)  # rliable's bootstrap draws from numpy's global RNG
+    _, interval = rly.get_interval_estimates(
+        {"m": fixed}, lambda x: np.array([rly_metrics.aggregate_iqm(x)]), reps=REPS
+    )
+    got = iqm_ci(fixed[:, 0], seed=0)
+    assert iqm_ci(fixed[:, 0], seed=0) == got  # reproducible
+    assert got[0] == pytest.approx(rly_metrics.aggregate_iqm(fixed))
+    assert got[1:] == pytest.approx((interval["m"][0, 0], interval["m"][1, 0]))
+    assert lo <= point <= hi
+    assert iqm_ci(np.array([7.0])) == (7.0, 7.0, 7.0)
+
+
+def test_time_to_threshold_uses_the_moving_average():
+    steps = np.array([100.0, 200, 300, 400, 500, 600])
+    values = np.array([0.0, 0, 10, 0, 10, 10])  # a lone 10 at 300 is not yet "reached"
+    assert time_to_threshold(steps, values, 6.0, window=3) == 500.0  # mean(10, 0, 10)
+    assert time_to_threshold(steps, values, 50.0, window=3) == float("inf")
+
+
+def test_task_table_by_hand(tmp_path):
+    for seed, level in enumerate([0.0, 10.0, 20.0, 100.0], start=1):
+        _fake_run(tmp_path, "Centipede-8", "transfer", seed, [level] * 10)
+    for seed in (1, 2):
+        _fake_run(tmp_path, "Centipede-8", "scratch", seed, np.linspace(0, 9, 10))
+    rows, threshold = task_table(discover(tmp_path), "scratch", None)
+    table = {r["label"]: r for r in rows}
+    # constant curves: jumpstart = AUC = final = the level; IQM of 0, 10, 20, 100 = 15
+    for metric in ("jumpstart", "auc", "final"):
+        assert table["transfer"][metric][0] == pytest.approx(15.0)
+    # scratch 0..9: AUC = 4.5, final = last 10% of the span (steps >= 910): 9
+    assert table["scratch"]["auc"][0] == pytest.approx(4.5)
+    assert threshold == pytest.approx(9.0)
+    assert table["transfer"]["transfer_ratio"] == pytest.approx((15.0 - 4.5) / 4.5)
+    assert table["transfer"]["reached"] == 3  # the seeds at 10, 20 and 100 reach 9, not 0
+    assert "transfer_ratio" not in table["scratch"]
+
+
+def test_the_report_marks_runs_still_training_and_unfinished(tmp_path):
+    done = _fake_run(tmp_path, "Hopper", "ppo", 1, [1.0, 2.0, 3.0])
+    going = _fake_run(tmp_path, "Hopper", "ppo", 2, [1.0, 2.0], total=300)
+    stopped = _fake_run(tmp_path, "Hopper", "ppo", 3, [1.0], total=300)
+    lock = RunLock(going).acquire()
+    try:
+        states = {r.path: r.status for r in discover(tmp_path)}
+        assert states == {done: "finished", going: "running", stopped: "stopped"}
+        text = write_report(tmp_path).read_text()
+    finally:
+        lock.release()
+    assert "| ppo | 3 (1), 1 running |" in text
+    assert "| Hopper/ppo__s2 | running | 200 / 300 |" in text
+    assert "| Hopper/ppo__s3 | stopped | 100 / 300 |" in text
+    assert (tmp_path / "report" / "curves.png").stat().st_size > 0
+    assert {r.status for r in discover(tmp_path)} == {"finished", "stopped"}  # lock released
+
+
+def test_several_tasks_get_a_normalised_aggregate(tmp_path):
+    for task, scale in (("A", 1.0), ("B", 1000.0)):
+        for seed in (1, 2):
+            _fake_run(tmp_path, task, "good", seed, [scale] * 3)
+            _fake_run(tmp_path, task, "bad", seed, [0.0] * 3)
+    text = write_report(tmp_path).read_text()
+    # min-max per task: good = 1, bad = 0 on both, whatever the tasks' scales
+    assert "| good | 1.00 [1.00, 1.00] |" in text and "| bad | 0.00 [0.00, 0.00] |" in text
+
+
+def test_lock_holder_names_a_live_holder_only(tmp_path):
+    assert RunLock.holder(tmp_path) is None
+    lock = RunLock(tmp_path).acquire()
+    assert RunLock.holder(tmp_path)["pid"] > 0
+    lock.release()
+    (tmp_path / ".lock").write_text('{"pid": 1}')  # left by a killed process: stale
+    assert RunLock.holder(tmp_path) is None

@@ -1,0 +1,313 @@
+"""``turret report DIR``: a Markdown report with figures of every run below a directory.
+
+Runs are found by their ``config.json``; a run's task is its target robot, its label the
+run directory's name without ``__sSEED`` (the grid's layout ``OUT/TARGET/LABEL__sSEED``;
+elsewhere the method name). A grid's ``experiment.json`` adds the spec's order of methods
+and its from-scratch reference.
+
+Per task and label, over seeds (rliable, Agarwal et al. 2021):
+
+* jumpstart (mean return over the first 5% of steps), AUC (mean return over training),
+  final return (last 10%): interquartile mean (IQM) with a stratified-bootstrap 95% CI;
+* time to threshold: median steps until the run's return (a 5-update moving average)
+  first reaches the threshold, by default the from-scratch reference's mean final return;
+* transfer ratio: ``(AUC - AUC_scratch) / |AUC_scratch|`` of the IQMs (Taylor & Stone's
+  area ratio; the absolute value keeps its sign meaningful for negative returns).
+
+With several tasks, an aggregate IQM of the final return, min-max normalised per task
+over all its runs, is bootstrapped over runs within tasks. Runs still training (their
+directory's lock is held) or stopped before their budget are listed and marked; they
+enter the statistics with the steps they have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from turret.analysis.metrics import area_under_curve, final_return, jumpstart, read_curve
+
+REPS = 2000
+"""Bootstrap replications of every interval."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunInfo:
+    path: Path
+    task: str
+    label: str
+    seed: int
+    status: str
+    """``finished``, ``running`` (lock held) or ``stopped`` (before its budget)."""
+    steps: float
+    total_steps: int
+
+
+def discover(root: str | Path) -> list[RunInfo]:
+    """Every run directory below ``root`` (any depth), in path order."""
+    from turret.persist.run_dir import RunLock
+
+    runs = []
+    for config_path in sorted(Path(root).rglob("config.json")):
+        path = config_path.parent
+        if not (path / "metrics.csv").is_file():
+            continue
+        cfg = json.loads(config_path.read_text())
+        run = cfg.get("run", {})
+        ppo = run.get("ppo", {})
+        per_update = ppo.get("steps_per_update", 2048)
+        total = -(-run.get("total_timesteps", 0) // per_update) * per_update
+        match = re.fullmatch(r"(.+)__s(\d+)", path.name)
+        label = match.group(1) if match else cfg.get("method", path.name)
+        seed = int(match.group(2)) if match else int(run.get("seed", 0))
+        steps, _ = read_curve(path)
+        done = (
+            json.loads((path / "model.json").read_text()).get("global_step", 0)
+            if (path / "model.json").is_file()
+            else 0
+        )
+        if RunLock.holder(path) is not None:
+            status = "running"
+        elif done >= total:
+            status = "finished"
+        else:
+            status = "stopped"
+        last = float(steps[-1]) if len(steps) else 0.0
+        runs.append(RunInfo(path, run.get("env", "?"), label, seed, status, last, total))
+    return runs
+
+
+def iqm_ci(scores: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
+    """``(IQM, CI low, CI high)`` of ``scores [R]`` or ``[R, T]`` by rliable's stratified
+    bootstrap (percentile, 95%). NaN scores are dropped (1-D only)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    scores = np.asarray(scores, dtype=float)
+    if scores.ndim == 1:
+        scores = scores[np.isfinite(scores)][:, None]
+    if scores.shape[0] == 0:
+        return float("nan"), float("nan"), float("nan")
+    point = float(metrics.aggregate_iqm(scores))
+    if scores.shape[0] == 1:
+        return point, point, point
+    # rliable's stratified bootstrap draws its indices from numpy's global RNG (its
+    # random_state argument no longer reaches them under arch 7), so seed that, and put
+    # the caller's state back afterwards.
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        _, interval = rly.get_interval_estimates(
+            {"x": scores}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=REPS
+        )
+    finally:
+        np.random.set_state(saved)
+    return point, float(interval["x"][0, 0]), float(interval["x"][1, 0])
+
+
+def time_to_threshold(
+    steps: np.ndarray, values: np.ndarray, threshold: float, window: int = 5
+) -> float:
+    """First step at which the ``window``-point moving average reaches ``threshold``
+    (``inf`` if it never does)."""
+    if len(values) == 0:
+        return float("inf")
+    w = min(window, len(values))
+    smooth = np.convolve(values, np.ones(w) / w, mode="valid")
+    hit = np.nonzero(smooth >= threshold)[0]
+    return float(steps[hit[0] + w - 1]) if len(hit) else float("inf")
+
+
+def task_table(
+    runs: list[RunInfo], scratch: str | None, threshold: float | None
+) -> tuple[list[dict[str, Any]], float | None]:
+    """One row of statistics per label of one task; returns ``(rows, threshold used)``."""
+    labels = list(dict.fromkeys(r.label for r in runs))
+    curves = {lb: [read_curve(r.path) for r in runs if r.label == lb] for lb in labels}
+    per_run = {
+        lb: {
+            "jumpstart": np.array([jumpstart(s, v) for s, v in cs]),
+            "auc": np.array([area_under_curve(s, v) for s, v in cs]),
+            "final": np.array([final_return(s, v) for s, v in cs]),
+        }
+        for lb, cs in curves.items()
+    }
+    if threshold is None and scratch in per_run:
+        threshold = float(np.nanmean(per_run[scratch]["final"]))
+    rows = []
+    for lb in labels:
+        mine = [r for r in runs if r.label == lb]
+        row: dict[str, Any] = {
+            "label": lb,
+            "runs": len(mine),
+            "finished": sum(r.status == "finished" for r in mine),
+            "running": sum(r.status == "running" for r in mine),
+            "steps": min(r.steps for r in mine),
+        }
+        for metric, vals in per_run[lb].items():
+            row[metric] = iqm_ci(vals)
+            row[f"{metric}_runs"] = vals
+        if threshold is not None:
+            times = np.array([time_to_threshold(s, v, threshold) for s, v in curves[lb]])
+            row["time_to_threshold"] = float(np.median(times))
+            row["reached"] = int(np.isfinite(times).sum())
+        if scratch in per_run and lb != scratch:
+            ref = iqm_ci(per_run[scratch]["auc"])[0]
+            row["transfer_ratio"] = (row["auc"][0] - ref) / abs(ref) if ref else float("nan")
+        rows.append(row)
+    return rows, threshold
+
+
+def aggregate_final(
+    tables: Mapping[str, list[dict[str, Any]]],
+) -> dict[str, tuple[float, float, float]]:
+    """IQM and CI over tasks of each label's final return, min-max normalised per task
+    over all of that task's runs (labels present in every task; runs cut to the fewest)."""
+    labels = [lb["label"] for lb in next(iter(tables.values()))]
+    labels = [lb for lb in labels if all(any(r["label"] == lb for r in t) for t in tables.values())]
+    columns: dict[str, list[np.ndarray]] = {lb: [] for lb in labels}
+    for rows in tables.values():
+        every = np.concatenate([r["final_runs"] for r in rows])
+        lo, hi = np.nanmin(every), np.nanmax(every)
+        for r in rows:
+            if r["label"] in columns:
+                columns[r["label"]].append((r["final_runs"] - lo) / ((hi - lo) or 1.0))
+    out = {}
+    for lb, cols in columns.items():
+        n = min(len(c) for c in cols)
+        out[lb] = iqm_ci(np.stack([c[:n] for c in cols], axis=1))
+    return out
+
+
+def _fmt(x: tuple[float, float, float]) -> str:
+    return f"{x[0]:.1f} [{x[1]:.1f}, {x[2]:.1f}]"
+
+
+def _steps(x: float) -> str:
+    return "never" if not np.isfinite(x) else f"{x / 1e3:,.0f}k"
+
+
+def write_report(
+    root: str | Path, out: str | Path | None = None, thresholds: Mapping[str, float] | None = None
+) -> Path:
+    """Writes ``OUT/report.md`` (default ``ROOT/report/``) with curves and interval plots.
+
+    Raises:
+        ConfigError: no run below ``root``.
+    """
+    from turret.analysis.plots import plot_intervals, plot_task_curves
+    from turret.errors import ConfigError
+
+    root = Path(root)
+    out = Path(out) if out is not None else root / "report"
+    runs = discover(root)
+    if not runs:
+        raise ConfigError(f"no run directories (config.json + metrics.csv) below {root}")
+    manifest_path = root / "experiment.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    order = manifest.get("methods", [])
+    rank = {lb: i for i, lb in enumerate(order)}
+    runs.sort(key=lambda r: (rank.get(r.label, len(rank)), r.label, r.seed))
+    scratch = manifest.get("scratch")
+    tasks = list(dict.fromkeys(manifest.get("tasks", {}))) + sorted({r.task for r in runs})
+    tasks = [t for t in dict.fromkeys(tasks) if any(r.task == t for r in runs)]
+    by_task = {t: [r for r in runs if r.task == t] for t in tasks}
+    thresholds = dict(thresholds or {})
+    tables, used = {}, {}
+    for t, rs in by_task.items():
+        tables[t], used[t] = task_table(rs, scratch, thresholds.get(t))
+
+    out.mkdir(parents=True, exist_ok=True)
+    curves_png = plot_task_curves(
+        {
+            t: {
+                lb: [r.path for r in rs if r.label == lb]
+                for lb in dict.fromkeys(r.label for r in rs)
+            }
+            for t, rs in by_task.items()
+        },
+        out / "curves.png",
+    )
+    intervals_png = plot_intervals(
+        {
+            t: {row["label"]: {"AUC": row["auc"], "final return": row["final"]} for row in rows}
+            for t, rows in tables.items()
+        },
+        out / "intervals.png",
+    )
+    title = manifest.get("experiment", root.name)
+    lines = [
+        f"# Report: {title}" + (f" ({manifest['scale']} scale)" if "scale" in manifest else ""),
+        "",
+    ]
+    if manifest.get("about"):
+        lines += [manifest["about"], ""]
+    lines += [
+        f"Made by `turret report {root}` from {len(runs)} runs. IQM over seeds with "
+        f"stratified-bootstrap 95% CIs (rliable, {REPS} replications). Jumpstart: mean "
+        "return over the first 5% of steps; AUC: mean return over training; final: last "
+        "10%. Time to threshold: median steps until a run's 5-update moving average "
+        "reaches the threshold. Transfer ratio: (AUC - AUC scratch) / |AUC scratch|"
+        + (f", scratch = `{scratch}`." if scratch else " (no scratch reference)."),
+        "",
+        f"![learning curves]({curves_png.name})",
+        "",
+        f"![interval estimates]({intervals_png.name})",
+        "",
+    ]
+    for t, rows in tables.items():
+        thr = used[t]
+        lines += [f"## {t}", ""]
+        if thr is not None:
+            lines += [
+                f"Threshold: {thr:.1f}"
+                + (" (scratch's mean final return)" if t not in thresholds else ""),
+                "",
+            ]
+        lines += [
+            "| method | runs (finished) | steps | jumpstart | AUC | final return | time to threshold | transfer ratio |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for row in rows:
+            state = f"{row['runs']} ({row['finished']})" + (
+                f", {row['running']} running" if row["running"] else ""
+            )
+            ttt = (
+                f"{_steps(row['time_to_threshold'])} ({row['reached']}/{row['runs']})"
+                if "time_to_threshold" in row
+                else "-"
+            )
+            ratio = f"{row['transfer_ratio']:+.2f}" if "transfer_ratio" in row else "-"
+            lines.append(
+                f"| {row['label']} | {state} | {row['steps']:,.0f} | {_fmt(row['jumpstart'])} | "
+                f"{_fmt(row['auc'])} | {_fmt(row['final'])} | {ttt} | {ratio} |"
+            )
+        lines.append("")
+    if len(tables) > 1:
+        agg = aggregate_final(tables)
+        lines += [
+            "## All tasks",
+            "",
+            "Final return, min-max normalised per task; IQM [95% CI].",
+            "",
+        ]
+        lines += ["| method | normalised final return |", "|---|---:|"]
+        lines += [f"| {lb} | {v[0]:.2f} [{v[1]:.2f}, {v[2]:.2f}] |" for lb, v in agg.items()]
+        lines.append("")
+    unfinished = [r for r in runs if r.status != "finished"]
+    if unfinished:
+        lines += ["## Runs not finished", "", "| run | status | steps |", "|---|---|---:|"]
+        lines += [
+            f"| {r.path.relative_to(root)} | {r.status} | {r.steps:,.0f} / {r.total_steps:,} |"
+            for r in unfinished
+        ]
+        lines.append("")
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    return report

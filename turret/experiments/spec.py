@@ -1,0 +1,230 @@
+"""Experiment specs: the paper's experiment families as data, expanded into planned runs.
+
+A spec is one TOML file in ``turret/experiments/specs/`` (or any path). It names
+
+* ``tasks``: each a target robot with the sources a transfer method draws on;
+* ``methods``: labelled method variants, each ``method`` (a registered training method)
+  plus ``model`` (fields of that method's config; a transfer method's ``sources`` default
+  to the task's) and ``run`` (``RunConfig`` fields, e.g. ``ppo``);
+* ``scales``: ``smoke`` (CI-sized), ``local`` (this machine) and ``paper`` (the paper's
+  protocol), each with a budget, seeds, and optionally a subset of tasks and methods and
+  ``run`` overrides;
+* ``scratch``: the label that learns from scratch, against which ``turret report``
+  computes transfer ratios.
+
+Planning builds every run's ``RunConfig`` and model config, so an unknown method, robot,
+source or config field fails here, before anything trains. A planned run lives in
+``OUT/TARGET/LABEL__sSEED``; the runner (``turret.experiments.runner``) recognises runs
+that are already there.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+from turret.errors import ConfigError, TurretError
+from turret.persist.config import RunConfig, from_dict, validate
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover (3.10)
+    import tomli as tomllib
+
+#: The shipped specs, one TOML file per experiment family.
+SPEC_DIR = Path(__file__).resolve().parent / "specs"
+SCALES = ("smoke", "local", "paper")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedRun:
+    """One run of a grid: what ``turret.algos.ppo.train`` gets, and where it sits."""
+
+    task: str
+    """Target robot (env id)."""
+    label: str
+    """Method variant's label in the spec (also the run directory's stem)."""
+    seed: int
+    run: RunConfig
+    model: Any
+    """The method's model config (``get_method(run.method).config_cls`` instance)."""
+
+    @property
+    def key(self) -> str:
+        """``TARGET/LABEL__sSEED``: the run's path below the grid's output directory."""
+        return f"{_safe(self.task)}/{self.label}__s{self.seed}"
+
+    @property
+    def total_steps(self) -> int:
+        return self.run.num_updates * self.run.ppo.steps_per_update
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentSpec:
+    """A parsed spec file (see the module docstring for its keys)."""
+
+    name: str
+    about: str
+    tasks: dict[str, tuple[str, ...]]
+    """``{target: sources}``, in the file's order."""
+    methods: dict[str, dict[str, Any]]
+    """``{label: {"method": str, "model": dict, "run": dict}}``."""
+    scales: dict[str, dict[str, Any]]
+    scratch: str | None
+    path: Path
+
+
+def _safe(env_id: str) -> str:
+    return env_id.replace("/", "_").replace("\\", "_")
+
+
+def list_specs() -> list[str]:
+    """Names of the shipped specs."""
+    return sorted(p.stem for p in SPEC_DIR.glob("*.toml"))
+
+
+def load_spec(name_or_path: str | Path) -> ExperimentSpec:
+    """Reads a shipped spec by name, or a spec file by path.
+
+    Raises:
+        ConfigError: no such spec, invalid TOML, or keys missing or misspelt.
+    """
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = SPEC_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        raise ConfigError(
+            f"unknown experiment {str(name_or_path)!r}; shipped ones: {', '.join(list_specs())} "
+            "(or pass the path of a .toml spec)"
+        )
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path} is not valid TOML: {e}") from e
+    where = str(path)
+    _check_keys(data, {"name", "about", "tasks", "methods", "scales", "scratch"}, where)
+    tasks: dict[str, tuple[str, ...]] = {}
+    for t in data.get("tasks", []):
+        _check_keys(t, {"target", "sources"}, f"{where} [[tasks]]")
+        if "target" not in t:
+            raise ConfigError(f"{where}: every [[tasks]] entry needs a target")
+        tasks[t["target"]] = tuple(t.get("sources", ()))
+    methods = {}
+    for label, m in data.get("methods", {}).items():
+        _check_keys(m, {"method", "model", "run"}, f"{where} [methods.{label}]")
+        if "method" not in m:
+            raise ConfigError(
+                f"{where} [methods.{label}]: give the training method, e.g. method = 'ppo'"
+            )
+        methods[label] = {
+            "method": m["method"],
+            "model": m.get("model", {}),
+            "run": m.get("run", {}),
+        }
+    scales = data.get("scales", {})
+    for scale, s in scales.items():
+        if scale not in SCALES:
+            raise ConfigError(f"{where}: unknown scale {scale!r}; scales are {', '.join(SCALES)}")
+        _check_keys(
+            s, {"total_timesteps", "seeds", "tasks", "methods", "run"}, f"{where} [scales.{scale}]"
+        )
+    if not tasks or not methods:
+        raise ConfigError(f"{where}: a spec needs at least one [[tasks]] and one [methods.*] entry")
+    scratch = data.get("scratch")
+    if scratch is not None and scratch not in methods:
+        raise ConfigError(
+            f"{where}: scratch = {scratch!r} is not one of the methods {list(methods)}"
+        )
+    name = data.get("name", path.stem)
+    return ExperimentSpec(name, data.get("about", ""), tasks, methods, scales, scratch, path)
+
+
+def _check_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``over``, nested tables merged key by key."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def plan(
+    spec: ExperimentSpec, scale: str, out: str | Path, device: str | None = None
+) -> list[PlannedRun]:
+    """Every run of ``spec`` at ``scale``, configured and checked, in a stable order.
+
+    ``device`` (``RunConfig.device``) overrides the spec's for every run; it does not
+    change which runs count as finished.
+
+    Raises:
+        ConfigError / UnknownEnvError / CheckpointError: unknown scale, method, robot,
+            source, or an invalid config field; nothing has run.
+    """
+    from turret.algos.loading import resolve_source
+    from turret.algos.policy import get_method
+    from turret.envs.registry import resolve
+
+    if scale not in spec.scales:
+        raise ConfigError(
+            f"experiment {spec.name!r} has no scale {scale!r}; it has {', '.join(spec.scales)}"
+        )
+    s = spec.scales[scale]
+    tasks = s.get("tasks", list(spec.tasks))
+    labels = s.get("methods", list(spec.methods))
+    for kind, names, known in (("task", tasks, spec.tasks), ("method", labels, spec.methods)):
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise ConfigError(f"{spec.path} [scales.{scale}]: unknown {kind}(s) {unknown}")
+    for target in tasks:
+        resolve(target)
+        for source in spec.tasks[target]:
+            resolve_source(source)
+    out = Path(out)
+    runs = []
+    for target in tasks:
+        for label in labels:
+            m = spec.methods[label]
+            method = get_method(m["method"])
+            model = dict(m["model"])
+            names = {f.name for f in dataclasses.fields(method.config_cls)}
+            if "sources" in names and "sources" not in model:
+                if not spec.tasks[target]:
+                    raise ConfigError(
+                        f"{spec.path}: method {label!r} needs sources; task {target!r} has none"
+                    )
+                model["sources"] = list(spec.tasks[target])
+            for source in model.get("sources", []):
+                resolve_source(source)
+            try:
+                model_cfg = from_dict(method.config_cls, model)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"{spec.path} [methods.{label}] model: {e}") from e
+            run_fields = _merge(s.get("run", {}), m["run"])
+            for seed in s.get("seeds", [1]):
+                fields = {
+                    **run_fields,
+                    "env": target,
+                    "method": m["method"],
+                    "seed": seed,
+                    "total_timesteps": s.get("total_timesteps", RunConfig.total_timesteps),
+                    **({"device": device} if device is not None else {}),
+                }
+                p = PlannedRun(target, label, seed, None, model_cfg)  # type: ignore[arg-type]
+                fields["run_dir"] = str(out / p.key)
+                try:
+                    run_cfg = from_dict(RunConfig, fields)
+                    validate(run_cfg)
+                except TurretError:
+                    raise
+                except (TypeError, ValueError) as e:
+                    raise ConfigError(f"{spec.path} [methods.{label}] run: {e}") from e
+                runs.append(dataclasses.replace(p, run=run_cfg))
+    return runs
