@@ -215,17 +215,24 @@ class _KilledError(Exception):
     pass
 
 
-def test_lean_policy_saves_loads_and_resumes_exactly(tmp_path):
-    lean = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(8,))
-    full = train(_tiny_turret(tmp_path / "full"), lean)
+def train_killed_and_resumed(tmp_path: Path, make_run, model, kill_at: int = 3):
+    """Trains ``make_run(tmp_path / "full")`` straight through, and ``tmp_path / "killed"``
+    killed after update ``kill_at`` and resumed; returns the uninterrupted ``TrainResult``."""
+    full = train(make_run(tmp_path / "full"), model)
 
     def die(row):
-        if row["update"] == 3:
+        if row["update"] == kill_at:
             raise _KilledError
 
     with pytest.raises(_KilledError):
-        train(_tiny_turret(tmp_path / "killed"), lean, callback=die)
-    train(_tiny_turret(tmp_path / "killed", resume=True), lean)
+        train(make_run(tmp_path / "killed"), model, callback=die)
+    train(make_run(tmp_path / "killed", resume=True), model)
+    return full
+
+
+def test_lean_policy_saves_loads_and_resumes_exactly(tmp_path):
+    lean = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(8,))
+    full = train_killed_and_resumed(tmp_path, _tiny_turret, lean)
     assert _rows(tmp_path / "killed") == _rows(tmp_path / "full")
     loaded, meta = load_policy(tmp_path / "killed")
     assert meta["model_config"]["preset"] == "lean" and loaded.shared_representation

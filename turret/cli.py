@@ -148,6 +148,12 @@ class TransferCommand:
     """absolute: d^2 as in the paper; relative: d^2 over its mean across sources (scale-free)."""
     mix_output: bool = False
     """Also mix the action output layer with the sources' action means (per joint with --model.action-decoder per_joint); the paper mixes hidden layers only."""
+    lateral: Literal["convex", "additive"] = "convex"
+    """convex: z = p z + (1-p) sum_i omega_i z_i (the paper); additive: z = z + (1-p) sum_i omega_i z_i, so the target's own layers train at full rate while p is small."""
+    adapters: bool = False
+    """Learned matrices U_i^j (identity at the start) on each source's hidden pre-activations before mixing (Progressive Networks, CAT)."""
+    learn_p: bool = False
+    """p = max(schedule, a learned share) with CAT/MIKT's learnable logits (0.47 at the start)."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The target's structured network (``--propagation mean``: "w/o attention")."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -161,7 +167,8 @@ def transfer_command(cfg: TransferCommand) -> None:
     model = TransferConfig(
         sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
         p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
-        omega_distance=cfg.omega_distance, mix_output=cfg.mix_output, target=cfg.model,
+        omega_distance=cfg.omega_distance, mix_output=cfg.mix_output, lateral=cfg.lateral,
+        adapters=cfg.adapters, learn_p=cfg.learn_p, target=cfg.model,
     )  # fmt: skip
     run = RunConfig(
         env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",

@@ -32,7 +32,7 @@ from turret.errors import CheckpointError, ConfigError
 from turret.experiments.spec import ExperimentSpec, PlannedRun
 from turret.persist.checkpoint import atomic_write_json
 from turret.persist.provenance import code_version
-from turret.persist.run_dir import config_differences
+from turret.persist.run_dir import check_same_config
 
 log = logging.getLogger(__name__)
 
@@ -66,16 +66,13 @@ def run_state(run: PlannedRun) -> State:
     config_path = path / "config.json"
     if not config_path.is_file():
         return "new"
-    saved = _read_json(config_path)
     _, compare = run_config_dict(run.run, get_method(run.run.method), run.model)
     defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(run.model))}
-    diffs = config_differences(saved.get("compare"), compare, defaults=defaults)
-    if diffs:
-        raise ConfigError(
-            f"{path} holds a run whose config differs from the experiment's:\n  "
-            + "\n  ".join(diffs)
-            + "\nChoose another --out, or move that run away."
-        )
+    check_same_config(
+        config_path, compare, defaults,
+        f"{path} holds a run whose config differs from the experiment's",
+        "Choose another --out, or move that run away.",
+    )  # fmt: skip
     model_json = path / "model.json"
     if model_json.is_file():
         done = _read_json(model_json).get("update", 0)

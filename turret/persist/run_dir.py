@@ -58,6 +58,28 @@ def config_differences(saved: Any, given: Any, prefix: str = "", defaults: Any =
     return [] if saved == given else [f"{prefix}: {saved!r} (saved) vs {given!r} (given)"]
 
 
+def check_same_config(
+    config_path: Path,
+    compare: dict[str, Any],
+    defaults: dict[str, Any] | None,
+    what: str,
+    advice: str,
+) -> None:
+    """Raises ``ConfigError`` (``what``, the differing keys, ``advice``) unless the saved
+    ``config.json``'s ``compare`` part equals ``compare`` (see ``config_differences``).
+
+    Raises:
+        CheckpointError: ``config_path`` is not valid JSON.
+    """
+    try:
+        saved = json.loads(Path(config_path).read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{config_path} is not valid JSON ({e})") from e
+    diffs = config_differences(saved.get("compare"), compare, defaults=defaults)
+    if diffs:
+        raise ConfigError(f"{what}:\n  " + "\n  ".join(diffs) + f"\n{advice}")
+
+
 class RunLock:
     """An exclusive lock on a run directory while one process trains in it.
 
@@ -186,17 +208,11 @@ class RunDir:
                 raise ConfigError(
                     f"--resume: {run.path} holds no run (no config.json); drop --resume to start one"
                 )
-            try:
-                saved = json.loads(run.config_path.read_text())
-            except json.JSONDecodeError as e:
-                raise CheckpointError(f"{run.config_path} is not valid JSON ({e})") from e
-            diffs = config_differences(saved.get("compare"), compare, defaults=defaults)
-            if diffs:
-                raise ConfigError(
-                    f"--resume: the config differs from {run.config_path}:\n  "
-                    + "\n  ".join(diffs)
-                    + "\nPass the same options as the original run, or use a new --run-dir."
-                )
+            check_same_config(
+                run.config_path, compare, defaults,
+                f"--resume: the config differs from {run.config_path}",
+                "Pass the same options as the original run, or use a new --run-dir.",
+            )  # fmt: skip
             return run
         if run.path.exists() and (not run.path.is_dir() or any(run.path.iterdir())):
             raise ConfigError(

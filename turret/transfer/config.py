@@ -38,6 +38,12 @@ class TransferConfig:
     on the embedding scale (an extension, docs/transfer.md)."""
     mix_output: bool = False
     """Also mix the action output layer, ``mu = p * mu + (1 - p) * sum_i omega_i mu_i`` (an extension: per joint with ``action_decoder="per_joint"``; with the global decoder the sources need the target's number of actions)."""
+    lateral: Literal["convex", "additive"] = "convex"
+    """How a layer mixes: ``convex`` z = p z + (1 - p) sum_i omega_i z_i (the paper; the target's own layers get gradients scaled by p); ``additive`` z = z + (1 - p) sum_i omega_i z_i (the target's layers train at full rate from the first update; an extension for the transfer study)."""
+    adapters: bool = False
+    """Pass each source's hidden pre-activations through a learned matrix U_i^j, initialised to the identity, before mixing (Progressive Networks, CAT; an extension)."""
+    learn_p: bool = False
+    """p = max(schedule, softmax(theta)_0) with two learned logits theta initialised at (-0.1, 0.01) as in CAT/MIKT (0.47 at the start); the schedule still takes p to 1 and removes the sources (an extension)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -56,6 +62,10 @@ class TransferConfig:
         if self.weighting not in ("distance", "performance"):
             raise ConfigError(
                 f"weighting must be 'distance' or 'performance', got {self.weighting!r}"
+            )
+        if self.lateral not in ("convex", "additive"):
+            raise ConfigError(
+                f"lateral must be 'convex' (the paper) or 'additive', got {self.lateral!r}"
             )
         if self.omega_distance not in OMEGA_DISTANCES:
             raise ConfigError(

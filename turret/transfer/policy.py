@@ -22,6 +22,12 @@ reads the ``s_emb_i`` of its one ``G``). Sources and target may be of either pre
 rollout batch are computed once and cached for the PPO epochs (``rollout_aux``): they are
 fixed functions of the observation.
 
+Options for the transfer study (issue 17), all off in the paper's formula: ``lateral=
+"additive"`` (``z + (1 - p) sum_i omega_i z_i``, so the target's own layers get full
+gradients while p is small), ``adapters`` (learned ``U_i^j``, identity at the start, on
+each source's hidden pre-activations) and ``learn_p`` (CAT/MIKT's learned independence,
+floored by the schedule); see ``turret.transfer.weights``.
+
 Ablations: ``weighting="performance"`` (paper's *w/o distance*) replaces omega with a
 state-independent softmax over each source's mean return on the target (measured by
 rolling out the target with only that source's lateral input, as CAT does);
@@ -42,9 +48,11 @@ from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.nn.structured import TurretPolicy
 from turret.transfer.config import TransferConfig
 from turret.transfer.weights import (
+    adapt,
     embedding_sq_distances,
     entropy,
     lateral_mix,
+    learned_p,
     p_schedule,
     performance_weights,
     transfer_weights,
@@ -98,6 +106,14 @@ class TransferPolicy(nn.Module):
         ``load_state_dict``)."""
         self._omega_sum = torch.zeros(len(sources), dtype=torch.float64)
         self._entropy_sum, self._omega_count = 0.0, 0
+        # The transfer study's gradient-path options (TransferConfig.adapters / learn_p).
+        S, hidden = len(sources), target.cfg.out_hidden
+        eyes = lambda: nn.ParameterList(  # noqa: E731 (U_i^j = I: adapters start as no-ops)
+            [nn.Parameter(torch.eye(h).repeat(S, 1, 1)) for h in hidden]
+        )
+        self.actor_adapters = eyes() if cfg.adapters else None
+        self.critic_adapters = eyes() if cfg.adapters else None
+        self.p_logits = nn.Parameter(torch.tensor([-0.1, 0.01])) if cfg.learn_p else None
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """``nn.Module.load_state_dict``, noting sources whose saved weights differ.
@@ -147,9 +163,18 @@ class TransferPolicy(nn.Module):
         if self.cfg.weighting == "performance" and not self.independent:
             self._measure_source_performance()
 
+    def current_p(self) -> Tensor:
+        """The independence the mixing uses: the schedule's ``p``, or with ``learn_p`` the
+        larger of it and the learned share (a 0-d tensor that carries the gradient)."""
+        if self.p_logits is None or self.independent:
+            return self.p
+        return learned_p(self.p, self.p_logits)
+
     def training_metrics(self) -> dict[str, float]:
         """PPO hook: p, each source's mean omega and omega's entropy over the last rollout."""
-        row = {"transfer/p": float(self.p)}
+        row = {"transfer/p": float(self.current_p().detach())}
+        if self.p_logits is not None:
+            row["transfer/p_learned"] = float(torch.softmax(self.p_logits.detach(), 0)[0])
         n = max(self._omega_count, 1)
         for i, name in enumerate(self.source_names):
             value = float(self._omega_sum[i] / n) if self._omega_count else float("nan")
@@ -262,7 +287,8 @@ class TransferPolicy(nn.Module):
         None for the value: a rollout step needs only the actions, and the value networks
         are half the work.
         """
-        p = float(self.p)
+        p = float(self.p) if self.p_logits is None else self.current_p()
+        rule = self.cfg.lateral
         if aux is None:
             embs, actor_z, critic_z = self.source_outputs(obs, critic=critic)
         else:
@@ -270,14 +296,29 @@ class TransferPolicy(nn.Module):
         x = self.target.normalize(obs)
         s_emb, head_in = self.target.actor.features(x, self.graph)
         omega = self._omega(s_emb, embs) if omega is None else omega
-        mean = self.target.actor.head(head_in, lambda j, z: lateral_mix(z, actor_z[j], omega, p))
+        actor_u, critic_u = self.actor_adapters, self.critic_adapters
+        mean = self.target.actor.head(
+            head_in,
+            lambda j, z: lateral_mix(
+                z, actor_z[j] if actor_u is None else adapt(actor_z[j], actor_u[j]), omega, p, rule
+            ),
+        )
         if self.cfg.mix_output:  # the output layer mixes like the hidden ones (its z is mu)
-            mean = lateral_mix(mean, actor_z[-1], omega, p)
+            mean = lateral_mix(mean, actor_z[-1], omega, p, rule)
         if not critic:
             return mean, None, omega
         shared = self.target.shared_representation
         s_val = s_emb if shared else self.target.critic.embed(x, self.graph)
-        value = self.target.critic.head(s_val, lambda j, z: lateral_mix(z, critic_z[j], omega, p))
+        value = self.target.critic.head(
+            s_val,
+            lambda j, z: lateral_mix(
+                z,
+                critic_z[j] if critic_u is None else adapt(critic_z[j], critic_u[j]),
+                omega,
+                p,
+                rule,
+            ),
+        )
         return mean, value.squeeze(-1), omega
 
     def distribution(self, obs: Tensor) -> Normal:

@@ -7,6 +7,12 @@ Pure functions of tensors:
     z^j      <- p * z^j + (1 - p) * sum_i omega_i * z_i^j                lateral_mix
     p(t)      = p_start + (1 - p_start) * min(1, t / (ramp * T))          p_schedule
 
+and the transfer study's alternatives to the paper's gradient path (issue 17; all opt-in):
+
+    z^j      <- z^j + (1 - p) * sum_i omega_i * z_i^j      lateral_mix(rule="additive")
+    z_i^j    <- U_i^j z_i^j    (U_i^j learned, initialised to I)        adapt
+    p         = max(p(t), softmax(theta)_0)   (theta learned)            learned_p
+
 and the "w/o distance" ablation's weights, a softmax over each source's average return
 on the target (CAT, You et al. 2022), standardised so that the weights do not depend on
 the reward scale (``performance_weights``).
@@ -68,15 +74,25 @@ def embedding_sq_distances(s_emb: Tensor, s_emb_sources: Tensor) -> Tensor:
     return (s_emb.unsqueeze(0) - s_emb_sources).pow(2).sum(-1)
 
 
-def lateral_mix(z: Tensor, z_sources: Tensor, omega: Tensor, p: float) -> Tensor:
+def lateral_mix(
+    z: Tensor, z_sources: Tensor, omega: Tensor, p: float | Tensor, rule: str = "convex"
+) -> Tensor:
     """Mixes one hidden layer's pre-activations with the sources'.
+
+    ``rule="convex"`` is the paper's ``p z + (1 - p) sum_i omega_i z_i``: while ``p`` is
+    small the target's own ``z`` (and every target parameter below it) gets gradients
+    scaled by ``p``. ``rule="additive"`` is ``z + (1 - p) sum_i omega_i z_i``: the target's
+    path keeps its full gradient from the first update and the sources' input fades out
+    as ``p`` rises (the lateral form of Progressive Networks, Rusu et al. 2016).
 
     Args:
         z: Target pre-activation ``z^j [B, ..., H]`` (``[B, A, H]`` for a per-joint head:
             every joint mixes with the same state's ``omega``).
         z_sources: Sources' own pre-activations ``z_i^j`` ``[S, B, ..., H]``.
         omega: Source weights ``[B, S]`` (rows sum to 1).
-        p: Independence of the target, in ``[0, 1]``; ``p = 1`` returns ``z`` itself.
+        p: Independence of the target, in ``[0, 1]`` (a float, or a 0-d tensor when it is
+            learned); ``p = 1`` returns ``z`` itself.
+        rule: ``convex`` (the paper) or ``additive``.
 
     Returns:
         ``p * z + (1 - p) * sum_i omega_i z_i^j``, shaped like ``z``.
@@ -84,7 +100,34 @@ def lateral_mix(z: Tensor, z_sources: Tensor, omega: Tensor, p: float) -> Tensor
     if p >= 1.0:
         return z
     mixed = torch.einsum("bs,sb...->b...", omega, z_sources)
+    if rule == "additive":
+        return z + (1.0 - p) * mixed
     return p * z + (1.0 - p) * mixed
+
+
+def adapt(z_sources: Tensor, U: Tensor) -> Tensor:
+    """Learned lateral adapters: each source's pre-activations through its own matrix.
+
+    Args:
+        z_sources: ``z_i^j [S, B, ..., H]``.
+        U: ``U_i^j [S, K, H]`` (identity at initialisation, so ``adapt`` starts as a no-op).
+
+    Returns:
+        ``U_i^j z_i^j [S, B, ..., K]``.
+    """
+    return torch.einsum("s...h,skh->s...k", z_sources, U)
+
+
+def learned_p(scheduled: Tensor, logits: Tensor) -> Tensor:
+    """CAT/MIKT-style learned independence, floored by the schedule.
+
+    ``softmax(logits)[0]`` is the target's learned share (CAT initialises the logits at
+    -0.1 for the student and 0.01 for the teachers: 0.47); the schedule ``scheduled``
+    (a 0-d tensor) is a floor, so ``p`` still reaches 1 at the ramp's end, where the
+    sources are removed. The gradient reaches ``logits`` only while the learned share is
+    above the schedule.
+    """
+    return torch.maximum(scheduled, torch.softmax(logits, dim=0)[0])
 
 
 def p_schedule(
