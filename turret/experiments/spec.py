@@ -12,6 +12,10 @@ A spec is one TOML file in ``turret/experiments/specs/`` (or any path). It names
 * ``scratch``: the label that learns from scratch, against which ``turret report``
   computes transfer ratios.
 
+In a method's ``model`` and ``run`` strings, ``{target}`` stands for the task's target and
+``{source}`` for its first source, so one method can name a per-task path or source
+(``init_from = "{source}"``: fine-tune from the task's source).
+
 Planning builds every run's ``RunConfig`` and model config, so an unknown method, robot,
 source or config field fails here, before anything trains. A planned run lives in
 ``OUT/TARGET/LABEL__sSEED``; the runner (``turret.experiments.runner``) recognises runs
@@ -156,6 +160,19 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _fill(value: Any, target: str, sources: tuple[str, ...]) -> Any:
+    """``value`` with ``{target}`` / ``{source}`` replaced in every string, at any depth."""
+    if isinstance(value, str):
+        if "{source}" in value and not sources:
+            raise ConfigError(f"{value!r} names {{source}}, but task {target!r} has no sources")
+        return value.replace("{target}", target).replace("{source}", sources[0] if sources else "")
+    if isinstance(value, dict):
+        return {k: _fill(v, target, sources) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_fill(v, target, sources) for v in value]
+    return value
+
+
 def plan(
     spec: ExperimentSpec, scale: str, out: str | Path, device: str | None = None
 ) -> list[PlannedRun]:
@@ -191,7 +208,7 @@ def plan(
     runs = []
     for target in tasks:
         for label in labels:
-            m = spec.methods[label]
+            m = _fill(spec.methods[label], target, spec.tasks[target])
             method = get_method(m["method"])
             model = dict(m["model"])
             names = {f.name for f in dataclasses.fields(method.config_cls)}
@@ -201,7 +218,7 @@ def plan(
                         f"{spec.path}: method {label!r} needs sources; task {target!r} has none"
                     )
                 model["sources"] = list(spec.tasks[target])
-            for source in model.get("sources", []):
+            for source in [*model.get("sources", []), *filter(None, [m["run"].get("init_from")])]:
                 resolve_source(source)
             try:
                 model_cfg = from_dict(method.config_cls, model)
