@@ -179,3 +179,19 @@ def test_the_cli_lists_the_plan_and_its_states(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "2 runs, 256 env steps in all; 0 finished, 0 to resume, 2 new" in text
     assert "new      Hopper/ppo__s1" in text and not out.exists()
+
+
+def test_target_and_source_placeholders_are_filled_per_task(tmp_path):
+    runs = {r.key: r for r in plan(load_spec("transfer-controls"), "local", tmp_path)}
+    assert runs["Hopper/init__s1"].run.init_from == "Hopper"
+    assert runs["Centipede-4/init-transfer__s2"].run.init_from == "Centipede-4"
+    assert runs["Hopper/noise__s3"].model.sources == ("results/controls/noise_Hopper",)
+    assert runs["Hopper/paper__s1"].model.sources == ("Hopper",)
+    path = _spec(tmp_path)
+    path.write_text(
+        path.read_text().replace(
+            'method = "ppo"', 'method = "ppo"\nrun = { init_from = "{source}" }'
+        )
+    )
+    with pytest.raises(ConfigError, match="names \\{source\\}, but task 'Hopper' has no sources"):
+        plan(load_spec(path), "smoke", tmp_path)
