@@ -32,6 +32,7 @@ import platform
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 from bench_ppo_vs_sb3 import run_sb3  # same folder
@@ -48,7 +49,7 @@ NUM_ENVS = 4
 """The goal's setting (the speed issue): 2048 steps per update over 4 envs."""
 
 #: ``name: (method, model config, PPO config)``; None model = the method's default.
-VARIANTS: dict[str, tuple[str, StructuredConfig | None, PPOConfig]] = {
+VARIANTS: dict[str, tuple[str, Any, PPOConfig]] = {
     "ppo (MLP)": ("ppo", None, PPOConfig()),
     "turret paper": ("turret", StructuredConfig(preset="paper"), PPOConfig()),
     "turret paper + shared_representation": (
@@ -73,6 +74,14 @@ VARIANTS: dict[str, tuple[str, StructuredConfig | None, PPOConfig]] = {
         "turret",
         StructuredConfig(),
         PPOConfig(num_minibatches=8),
+    ),
+    # the graph baselines at their defaults (Snowflake with its paper's minibatch 256 too)
+    "nervenet": ("nervenet", None, PPOConfig()),
+    "snowflake": ("snowflake", None, PPOConfig()),
+    "snowflake, PPO clip 0.1, minibatch 256": (
+        "snowflake",
+        None,
+        PPOConfig(clip_coef=0.1, num_minibatches=8),
     ),
 }
 

@@ -87,7 +87,7 @@ def test_eval_prints_mean_std_min_max(finished_run, capsys):
     "flags, message",
     [
         (["--env", "Hoper"], "unknown env id 'Hoper'"),
-        (["--method", "mlp"], "unknown method 'mlp'; known methods: ppo"),
+        (["--method", "mlp"], "unknown method 'mlp'; known methods: nervenet, ppo, snowflake"),
         (["--total-timesteps", "0"], "--total-timesteps must be positive"),
         (["--total-timesteps", "-5"], "--total-timesteps must be positive"),
         (["--num-envs", "3"], "multiple of --num-envs"),

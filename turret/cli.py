@@ -26,6 +26,7 @@ import tyro
 from turret.algos.stop import TrainingStopped, exit_status
 from turret.errors import ConfigError, TurretError
 from turret.experiments.demo import DemoConfig
+from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import PPOConfig, RunConfig
 
@@ -37,20 +38,24 @@ class TrainCommand:
     run: Annotated[RunConfig, tyro.conf.arg(name="")]
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """Structured network of method ``turret`` (``--propagation mean``: "w/o attention")."""
+    nervenet: NerveNetConfig = dataclasses.field(default_factory=NerveNetConfig)
+    """Network of method ``nervenet``."""
+    snowflake: SnowflakeConfig = dataclasses.field(default_factory=SnowflakeConfig)
+    """Network of method ``snowflake`` (NerveNet with all but the GRUs frozen)."""
 
 
-def _model_config(method: str, model: StructuredConfig) -> Any:
+def _model_config(method: str, cmd: TrainCommand) -> Any:
     from turret.algos.policy import get_method
 
     spec = get_method(method)
-    if spec.config_cls is StructuredConfig:
-        return model
-    if model != StructuredConfig():
-        raise ConfigError(
-            f"--model.* / --propagation configure structured networks; method {method!r} "
-            "does not use them (its network is fixed)."
-        )
-    return None
+    options = {"--model.*": cmd.model, "--nervenet.*": cmd.nervenet, "--snowflake.*": cmd.snowflake}
+    chosen = None
+    for flag, cfg in options.items():
+        if type(cfg) is spec.config_cls:
+            chosen = cfg
+        elif cfg != type(cfg)():
+            raise ConfigError(f"{flag} configure another method's network, not {method!r}'s")
+    return chosen
 
 
 class _Progress:
@@ -111,7 +116,7 @@ def _train(run: RunConfig, model_cfg: Any) -> None:
 
 def train_command(cfg: TrainCommand) -> None:
     """Train a policy with PPO; writes config, metrics, TensorBoard events and checkpoints."""
-    _train(cfg.run, _model_config(cfg.run.method, cfg.model))
+    _train(cfg.run, _model_config(cfg.run.method, cfg))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,6 +212,11 @@ def eval_command(cfg: EvalConfig) -> None:
 
     policy, meta = load_policy(cfg.run)
     env_id = cfg.env or meta["env"]["env_id"]
+    if env_id != meta["env"]["env_id"] and hasattr(policy, "for_morphology"):
+        import turret  # zero-shot on another robot: a per-type policy (NerveNet) rebinds
+
+        with_kwargs = parse_env_kwargs(cfg.env_kwargs) if cfg.env_kwargs else {}
+        policy = policy.for_morphology(turret.make(env_id, **with_kwargs).unwrapped.morphology)
     if cfg.env_kwargs is not None:
         env_kwargs = parse_env_kwargs(cfg.env_kwargs)
     else:

@@ -73,6 +73,7 @@ class Policy(Protocol):
 BUILTIN_METHOD_MODULES: list[str] = [
     "turret.algos.mlp_policy",
     "turret.nn.structured",
+    "turret.nn.nervenet",
     "turret.transfer.sources",
 ]
 
