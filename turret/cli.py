@@ -28,6 +28,7 @@ from turret.errors import ConfigError, TurretError
 from turret.experiments.demo import DemoConfig
 from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
 from turret.nn.structured import StructuredConfig
+from turret.nn.swat import SWATConfig
 from turret.persist.config import PPOConfig, RunConfig
 
 
@@ -42,13 +43,18 @@ class TrainCommand:
     """Network of method ``nervenet``."""
     snowflake: SnowflakeConfig = dataclasses.field(default_factory=SnowflakeConfig)
     """Network of method ``snowflake`` (NerveNet with all but the GRUs frozen)."""
+    swat: SWATConfig = dataclasses.field(default_factory=SWATConfig)
+    """Network of method ``swat`` (structure-aware transformer)."""
 
 
 def _model_config(method: str, cmd: TrainCommand) -> Any:
     from turret.algos.policy import get_method
 
     spec = get_method(method)
-    options = {"--model.*": cmd.model, "--nervenet.*": cmd.nervenet, "--snowflake.*": cmd.snowflake}
+    options = {
+        "--model.*": cmd.model, "--nervenet.*": cmd.nervenet, "--snowflake.*": cmd.snowflake,
+        "--swat.*": cmd.swat,
+    }  # fmt: skip
     chosen = None
     for flag, cfg in options.items():
         if type(cfg) is spec.config_cls:

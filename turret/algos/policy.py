@@ -74,6 +74,7 @@ BUILTIN_METHOD_MODULES: list[str] = [
     "turret.algos.mlp_policy",
     "turret.nn.structured",
     "turret.nn.nervenet",
+    "turret.nn.swat",
     "turret.transfer.sources",
 ]
 
