@@ -1,0 +1,124 @@
+"""``turret experiment`` and ``turret report``: grids of runs and their statistics."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from turret.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """``turret experiment NAME --scale smoke|local|paper [--backend local|ray]``."""
+
+    name: tyro.conf.Positional[str]
+    """Experiment: size-transfer, morphology-transfer, ablations, many-sources, large-agents (turret/experiments/specs/NAME.toml), or the path of a spec .toml."""
+    scale: Literal["smoke", "local", "paper"] = "smoke"
+    """smoke: minutes (CI-sized); local: fits this machine (hours to days); paper: the paper's protocol (5 seeds x 10M steps; a cluster)."""
+    backend: Literal["local", "ray"] = "local"
+    """local: a pool of worker processes on this machine; ray: Ray tasks (a local Ray instance, or the cluster at --ray-address)."""
+    ray_address: str | None = None
+    """Address of a running Ray cluster (`ray start --head` prints it; "auto" finds a local one). Default: start a Ray instance on this machine."""
+    out: Path | None = None
+    """Grid directory (default: runs/experiments/NAME/SCALE). Runs already there are resumed or skipped."""
+    workers: int | None = None
+    """Runs trained at a time (default: one per CPU core; with --ray-address: as many as the cluster schedules)."""
+    device: Literal["cpu", "cuda", "auto"] | None = None
+    """Where every run's networks train (see `turret train --help`); default: the spec's (cpu)."""
+    dry_run: bool = False
+    """List the planned runs and their state (new, partial, finished) without training."""
+
+
+def experiment_command(cfg: ExperimentConfig) -> None:
+    """Run one of the paper's experiment families as a grid of resumable runs."""
+    from tqdm import tqdm
+
+    from turret.experiments.runner import run_grid, run_state, write_manifest
+    from turret.experiments.spec import load_spec, plan
+
+    spec = load_spec(cfg.name)
+    out = cfg.out or Path("runs/experiments") / spec.name / cfg.scale
+    runs = plan(spec, cfg.scale, out, cfg.device)
+    if cfg.device is not None:
+        from turret.algos.ppo import resolve_device
+
+        resolve_device(cfg.device)  # no GPU for --device cuda: say so before any run
+    states = {r.key: run_state(r) for r in runs}
+    counts = {s: sum(v == s for v in states.values()) for s in ("new", "partial", "finished")}
+    steps = sum(r.total_steps for r in runs)
+    print(
+        f"{spec.name} ({cfg.scale}): {len(runs)} runs, {steps:,} env steps in all; "
+        f"{counts['finished']} finished, {counts['partial']} to resume, {counts['new']} new; {out}"
+    )
+    if cfg.dry_run:
+        for r in runs:
+            print(f"  {states[r.key]:<8} {r.key}  ({r.run.method}, {r.total_steps:,} steps)")
+        return
+    write_manifest(spec, cfg.scale, out, runs)
+    bar = None
+
+    def progress(g) -> None:
+        nonlocal bar
+        if bar is None:  # starts at the steps already trained, so its rate is this call's
+            bar = tqdm(
+                total=steps, initial=g.steps, unit="step", desc=spec.name, dynamic_ncols=True
+            )
+        bar.n = g.steps
+        bar.set_postfix(
+            done=f"{g.finished}/{g.runs}", running=g.running, failed=g.failed, refresh=False
+        )
+        bar.refresh()
+
+    try:
+        results = run_grid(runs, cfg.backend, cfg.workers, cfg.ray_address, progress)
+    except KeyboardInterrupt:
+        print("\nstopped; every run keeps its last checkpoint: rerun the same command to continue")
+        sys.exit(130)
+    finally:
+        if bar is not None:
+            bar.close()
+    failed = [r for r in results if r["status"] == "failed"]
+    stopped = [r for r in results if r["status"] == "stopped"]
+    for r in failed:
+        print(f"failed: {r['key']}: {r['error']}", file=sys.stderr)
+    print(
+        f"{len(results) - len(failed) - len(stopped)}/{len(runs)} runs finished; report: turret report {out}"
+    )
+    if failed or stopped:
+        print("rerun the same command to retry or continue the others", file=sys.stderr)
+        sys.exit(1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportConfig:
+    """``turret report DIR``."""
+
+    dir: tyro.conf.Positional[Path]
+    """A grid directory of `turret experiment` (or any directory holding run directories)."""
+    out: Path | None = None
+    """Where report.md and its figures go (default: DIR/report)."""
+    threshold: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """TASK=RETURN: the return whose time to reach is reported for TASK (default: the from-scratch method's mean final return); repeatable."""
+
+
+def report_command(cfg: ReportConfig) -> None:
+    """Markdown report with IQM, bootstrap CIs and figures of a grid's runs."""
+    from turret.analysis.report import write_report
+
+    thresholds = {}
+    for item in cfg.threshold:
+        task, sep, value = item.partition("=")
+        try:
+            thresholds[task] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ConfigError(f"--threshold wants TASK=RETURN, e.g. Centipede-12=500, got {item!r}")
+    path = write_report(cfg.dir, cfg.out, thresholds)
+    print(path.read_text())
+    print(f"wrote {path}")

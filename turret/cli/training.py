@@ -1,0 +1,240 @@
+"""``turret train``, ``transfer``, ``untrained`` and ``demo``: the commands that train."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tyro
+
+from turret.algos.stop import TrainingStopped, exit_status
+from turret.errors import ConfigError
+from turret.experiments.demo import DemoConfig
+from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
+from turret.nn.structured import StructuredConfig
+from turret.nn.swat import SWATConfig
+from turret.persist.config import PPOConfig, RunConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainCommand:
+    """``turret train --env ENV --method METHOD ...``."""
+
+    run: Annotated[RunConfig, tyro.conf.arg(name="")]
+    model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """Structured network of method ``turret`` (``--propagation mean``: "w/o attention")."""
+    nervenet: NerveNetConfig = dataclasses.field(default_factory=NerveNetConfig)
+    """Network of method ``nervenet``."""
+    snowflake: SnowflakeConfig = dataclasses.field(default_factory=SnowflakeConfig)
+    """Network of method ``snowflake`` (NerveNet with all but the GRUs frozen)."""
+    swat: SWATConfig = dataclasses.field(default_factory=SWATConfig)
+    """Network of method ``swat`` (structure-aware transformer)."""
+
+
+def _model_config(method: str, cmd: TrainCommand) -> Any:
+    from turret.algos.policy import get_method
+
+    spec = get_method(method)
+    options = {
+        "--model.*": cmd.model, "--nervenet.*": cmd.nervenet, "--snowflake.*": cmd.snowflake,
+        "--swat.*": cmd.swat,
+    }  # fmt: skip
+    chosen = None
+    for flag, cfg in options.items():
+        if type(cfg) is spec.config_cls:
+            chosen = cfg
+        elif cfg != type(cfg)():
+            raise ConfigError(
+                f"{flag} configure another method's network; method {method!r} does not use them"
+            )
+    return chosen
+
+
+class _Progress:
+    """A tqdm bar over env steps with steps/s and the mean of the last 10 returns."""
+
+    def __init__(self, total: int, desc: str | None = None):
+        self.total, self.desc = total, desc
+        self.bar = None
+        self.recent: list[float] = []
+
+    def __call__(self, row: dict[str, Any]) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:  # created at the first update, so errors print without a bar
+            self.bar = tqdm(
+                total=self.total, initial=row["global_step"], unit="step", desc=self.desc,
+                dynamic_ncols=True,
+            )  # fmt: skip
+        ret = row["charts/episodic_return"]
+        if not math.isnan(ret):
+            self.recent = [*self.recent[-9:], ret]
+        self.bar.n = row["global_step"]
+        extra = {"p": f"{row['transfer/p']:.2f}"} if "transfer/p" in row else {}
+        mean = f"{sum(self.recent) / len(self.recent):.1f}" if self.recent else "-"
+        self.bar.set_postfix(sps=f"{row['charts/SPS']:.0f}", ret=mean, **extra, refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _train(run: RunConfig, model_cfg: Any) -> None:
+    from turret.algos.ppo import train
+
+    progress = _Progress(run.num_updates * run.ppo.steps_per_update)
+    try:
+        result = train(run, model_cfg, callback=progress)
+    finally:
+        progress.close()
+    last = result.metrics[-1] if result.metrics else None
+    if last is not None:
+        # An update can end no episode (HalfCheetah's never terminate): report the last
+        # update that did.
+        returns = [r["charts/episodic_return"] for r in result.metrics]
+        finished = [r for r in returns if not math.isnan(r)]
+        recent = f"{finished[-1]:.1f}" if finished else "- (no episode finished yet)"
+        print(
+            f"{'stopped' if result.stopped_by else 'done'}: {last['global_step']} steps, "
+            f"last episodic return {recent}"
+        )
+    print(f"run directory: {result.run_dir.path}")
+    if result.stopped_by:
+        print(f"stopped by {result.stopped_by} with a checkpoint; continue with --resume")
+        # Non-zero so that a script running several trainings in a row stops too.
+        sys.exit(exit_status(result.stopped_by))
+
+
+def train_command(cfg: TrainCommand) -> None:
+    """Train a policy with PPO; writes config, metrics, TensorBoard events and checkpoints."""
+    _train(cfg.run, _model_config(cfg.run.method, cfg))
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferCommand:
+    """``turret transfer --env TARGET --source SRC --source SRC ...``."""
+
+    env: str
+    """Target env id (any robot, see `turret robots`)."""
+    env_kwargs: str = ""
+    """Target env constructor arguments as a JSON object (see `turret train --help`)."""
+    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """A source policy: run directory of `turret train --method turret` or a zoo name (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
+    total_timesteps: int = 1_000_000
+    """Environment steps to train the target for."""
+    seed: int = 1
+    """Seed of torch, the environments and everything else random."""
+    num_envs: int = 16
+    """Environments stepped in parallel."""
+    run_dir: Path | None = None
+    """Run directory (default: runs/ENV__turret-transfer__sSEED)."""
+    resume: bool = False
+    """Continue the run in --run-dir from its last checkpoint."""
+    init_from: str | None = None
+    """Start the target network from this trained policy's weights wherever they fit (a run directory or zoo name; e.g. one of the sources)."""
+    weighting: Literal["distance", "performance"] = "distance"
+    """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
+    p_start: float = 0.0
+    """Target independence p at the start of training."""
+    p_ramp_fraction: float = 0.5
+    """Fraction of training over which p rises linearly to 1 (then sources are dropped)."""
+    omega_temperature: float = 1.0
+    """omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller sharpens (docs/transfer.md)."""
+    omega_distance: Literal["absolute", "relative"] = "absolute"
+    """absolute: d^2 as in the paper; relative: d^2 over its mean across sources (scale-free)."""
+    mix_output: bool = False
+    """Also mix the action output layer with the sources' action means (per joint with --model.action-decoder per_joint); the paper mixes hidden layers only."""
+    lateral: Literal["convex", "additive"] = "convex"
+    """convex: z = p z + (1-p) sum_i omega_i z_i (the paper); additive: z = z + (1-p) sum_i omega_i z_i, so the target's own layers train at full rate while p is small."""
+    adapters: bool = False
+    """Learned matrices U_i^j (identity at the start) on each source's hidden pre-activations before mixing (Progressive Networks, CAT)."""
+    learn_p: bool = False
+    """p = max(schedule, a learned share) with CAT/MIKT's learnable logits (0.47 at the start)."""
+    model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """The target's structured network (``--propagation mean``: "w/o attention")."""
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    """PPO hyperparameters."""
+
+
+def transfer_command(cfg: TransferCommand) -> None:
+    """Train a target robot with TURRET's adaptive transfer from frozen source policies."""
+    from turret.transfer.config import TransferConfig
+
+    model = TransferConfig(
+        sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
+        p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
+        omega_distance=cfg.omega_distance, mix_output=cfg.mix_output, lateral=cfg.lateral,
+        adapters=cfg.adapters, learn_p=cfg.learn_p, target=cfg.model,
+    )  # fmt: skip
+    run = RunConfig(
+        env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",
+        total_timesteps=cfg.total_timesteps,
+        seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
+        init_from=cfg.init_from,
+    )  # fmt: skip
+    _train(run, model)
+
+
+@dataclasses.dataclass(frozen=True)
+class UntrainedConfig:
+    """``turret untrained --env ENV --run-dir DIR``: a noise-source control."""
+
+    env: str
+    """Robot the untrained network is built for."""
+    run_dir: Path
+    """Where model.safetensors / model.json go (usable as --source and --init-from)."""
+    seed: int = 0
+    """Seed of the random weights."""
+    normaliser_from: str | None = None
+    """Copy this trained policy's observation normaliser (run directory or zoo name), so only the weights differ from it."""
+    model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
+    """The network (match the sources it stands in for, e.g. --model.preset paper for the zoo's)."""
+
+
+def untrained_command(cfg: UntrainedConfig) -> None:
+    """Save an untrained structured policy: the noise-source control of a transfer."""
+    from turret.experiments.controls import save_untrained
+
+    path = save_untrained(cfg.env, cfg.run_dir, cfg.model, cfg.seed, cfg.normaliser_from)
+    print(f"untrained {cfg.model.preset} policy for {cfg.env}: {path}")
+
+
+def demo_command(cfg: DemoConfig) -> None:
+    """The main job: TURRET transfer vs from scratch on Centipede-8, with plot and summary."""
+    from turret.experiments.demo import run_demo
+
+    bars: dict[str, _Progress] = {}
+
+    def progress(label: str, row: dict[str, Any]) -> None:
+        if label not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[label] = _Progress(cfg.total_timesteps, desc=label)
+        bars[label](row)
+
+    try:
+        summary, png, changed = run_demo(cfg, progress)
+    except TrainingStopped as e:
+        print(f"demo {e} with a checkpoint; run `turret demo` again to continue")
+        sys.exit(e.exit_code)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    print(f"\n{cfg.target}, {cfg.total_timesteps:,} steps, seed {cfg.seed}")
+    print(f"{'method':<22} {'jumpstart':>10} {'AUC (mean return)':>18} {'final return':>13}")
+    for label, t in summary.items():
+        print(
+            f"{label:<22} {t['jumpstart_mean']:>10.1f} {t['auc_mean']:>18.1f} "
+            f"{t['final_mean']:>13.1f}"
+        )
+    print(f"learning curves: {png}")
+    if changed:
+        print(
+            f"note: the transfer run in {cfg.out_dir} was trained with earlier weights of "
+            f"{', '.join(changed)} (saved in the run), not the current ones. To rerun with the "
+            f"current sources, remove {cfg.out_dir} or pass --out-dir NEW_DIR."
+        )
