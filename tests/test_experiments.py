@@ -110,15 +110,14 @@ def test_the_smoke_scale_runs_end_to_end_and_a_rerun_skips_it(tmp_path):
     out = tmp_path / "grid"
     runs = plan(load_spec("size-transfer"), "smoke", out)
     results = run_grid(runs, workers=2)
-    assert [r["status"] for r in results] == ["finished"] * 3
+    methods = ("ppo", "turret", "turret-transfer", "nervenet", "snowflake", "swat")
+    assert [r["status"] for r in results] == ["finished"] * len(methods)
     assert {run_state(r) for r in runs} == {"finished"}
     before = _grid_metrics(out)
-    assert sorted(before) == sorted(
-        f"Centipede-12/{m}__s1" for m in ("ppo", "turret", "turret-transfer")
-    )
+    assert sorted(before) == sorted(f"Centipede-12/{m}__s1" for m in methods)
     assert all(len(rows) == 2 for rows in before.values())
     again = run_grid(runs, workers=2)
-    assert [r["status"] for r in again] == ["skipped"] * 3
+    assert [r["status"] for r in again] == ["skipped"] * len(methods)
     assert _grid_metrics(out) == before
 
 

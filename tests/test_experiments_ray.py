@@ -27,7 +27,7 @@ def test_the_smoke_scale_on_ray_equals_the_local_pool(tmp_path, local_ray):
     spec = load_spec("size-transfer")
     run_grid(plan(spec, "smoke", tmp_path / "local"), backend="local", workers=2)
     results = run_grid(plan(spec, "smoke", tmp_path / "ray"), backend="ray")
-    assert [r["status"] for r in results] == ["finished"] * 3
+    assert {r["status"] for r in results} == {"finished"} and len(results) == 6
     assert _grid_metrics(tmp_path / "ray") == _grid_metrics(tmp_path / "local")
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import re
 from collections.abc import Mapping
 from pathlib import Path
@@ -89,6 +90,7 @@ def iqm_ci(scores: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
     from rliable import library as rly
     from rliable import metrics
 
+    logging.getLogger("absl").setLevel(logging.WARNING)  # rliable logs every estimate at INFO
     scores = np.asarray(scores, dtype=float)
     if scores.ndim == 1:
         scores = scores[np.isfinite(scores)][:, None]
