@@ -114,6 +114,8 @@ def train(
         # checkpoint is resumed below, it overrides these weights.
         init_report = initialise_policy(policy, spec, cfg.init_from) if cfg.init_from else None
         policy.to(device)  # before FlatAdam, which makes the parameters views of one buffer
+        if cfg.compile and hasattr(policy, "compile_for_training"):
+            log.info("--compile: %d networks compile on first use", policy.compile_for_training())
         full_config, compare = run_config_dict(cfg, spec, model_cfg)
         defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(model_cfg))}
         run = RunDir.prepare(

@@ -248,6 +248,15 @@ class TurretPolicy(nn.Module):
         self.register_buffer("_nb_index", graph.table.index, persistent=False)
         self.register_buffer("_nb_bias", graph.table.bias, persistent=False)
 
+    def compile_for_training(self) -> int:
+        """``--compile``: ``torch.compile`` this policy's representation models ``G`` in
+        place (the same math; PyTorch compiles on the first call of each input shape).
+        Returns how many were compiled."""
+        models = {id(m): m for m in self.modules() if isinstance(m, RepresentationModel)}
+        for m in models.values():
+            m.compile()
+        return len(models)
+
     def initialise_from(self, source: nn.Module) -> dict:
         """``--init-from``: copies ``source``'s weights where they fit (``turret.nn.init_from``)."""
         from turret.nn.init_from import initialise_from

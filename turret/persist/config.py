@@ -95,6 +95,8 @@ class RunConfig:
     """torch intra-op threads, and numpy's BLAS threads during training (1 is fastest for small networks on few cores)."""
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     """Where the networks train: cpu (fastest for these small networks with few envs), cuda, or auto (cuda if torch sees a GPU). Environments always step on the CPU. A run may resume on another device; its numbers then differ from an uninterrupted run's in the last bits (other kernels, another sampling RNG)."""
+    compile: bool = False
+    """torch.compile the structured networks' representation models G (method turret and the transfer): the same math, 20-60 s of compiling at the start, then faster minibatches and rollouts (docs/structured_policy.md); off by default since short runs lose. Methods without it ignore it."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
 
@@ -105,6 +107,7 @@ class RunConfig:
         "checkpoint_every",
         "env_threads",
         "device",
+        "compile",
     )
 
     @property

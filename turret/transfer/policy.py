@@ -141,6 +141,10 @@ class TransferPolicy(nn.Module):
             )
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
+    def compile_for_training(self) -> int:
+        """``--compile``: the target's and every source's ``G`` (see ``TurretPolicy``)."""
+        return sum(p.compile_for_training() for p in [self.target, *self.sources])
+
     def initialise_from(self, source: nn.Module) -> dict:
         """``--init-from``: the target network starts from ``source``'s weights where they fit
         (the sources stay as loaded)."""
