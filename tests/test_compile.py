@@ -25,7 +25,7 @@ def test_compiled_policy_matches_eager_outputs_and_gradients(preset):
         outs = []
         for policy in (eager, compiled):
             policy.zero_grad()
-            logp, ent, value = policy.evaluate_actions(obs, actions)
+            logp, _, value = policy.evaluate_actions(obs, actions)
             (logp.mean() + value.mean()).backward()
             grads = [p.grad.clone() for p in policy.parameters() if p.grad is not None]
             outs.append((logp.detach(), value.detach(), grads))
