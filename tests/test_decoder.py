@@ -217,3 +217,20 @@ def test_mix_output_with_the_global_decoder_needs_equal_action_counts(tmp_path):
         make_transfer_policy(
             _info("Centipede-4"), TransferConfig(sources=(other,), target=glob, mix_output=True)
         )
+
+
+def test_a_per_joint_policy_is_evaluated_zero_shot_on_another_robot(tmp_path, capsys):
+    from turret.cli import main
+
+    run = tmp_path / "c4"
+    args = ["train", "--env", "Centipede-4", "--method", "turret", "--total-timesteps", "64",
+            "--num-envs", "2", "--ppo.steps-per-update", "64", "--ppo.num-minibatches", "2",
+            "--model.hidden", "8", "--model.heads", "2", "--model.readout-heads", "2"]  # fmt: skip
+    main([*args, "--model.action-decoder", "per_joint", "--run-dir", str(run)])
+    capsys.readouterr()
+    main(["eval", "--run", str(run), "--env", "Centipede-8", "--episodes", "2"])
+    assert capsys.readouterr().out.startswith("Centipede-8: turret after 64 steps")
+    main([*args, "--run-dir", str(tmp_path / "global")])  # the global decoder cannot
+    with pytest.raises(SystemExit):
+        main(["eval", "--run", str(tmp_path / "global"), "--env", "Centipede-8"])
+    assert "--model.action-decoder per_joint drives any robot" in capsys.readouterr().err

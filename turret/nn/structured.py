@@ -248,6 +248,28 @@ class TurretPolicy(nn.Module):
         self.register_buffer("_nb_index", graph.table.index, persistent=False)
         self.register_buffer("_nb_bias", graph.table.bias, persistent=False)
 
+    def for_morphology(self, morphology: Morphology) -> TurretPolicy:
+        """This policy's weights on another robot, for a zero-shot evaluation: a new policy
+        for ``morphology`` initialised from this one (``turret.nn.init_from``); with
+        ``action_decoder="per_joint"`` every weight transfers.
+
+        Raises:
+            ConfigError: something would stay freshly initialised (the global decoder's
+                output layer for another number of actions): not this policy any more.
+        """
+        from turret.errors import ConfigError
+
+        other = TurretPolicy(morphology, morphology.num_actuators, self.cfg).to(self._bias.device)
+        report = other.initialise_from(self)
+        if report["fresh"]:
+            raise ConfigError(
+                f"this policy cannot act on {morphology.name!r} as it is: {report['fresh'][:3]} "
+                "would be freshly initialised (the global action decoder has one output per "
+                "action of its own robot); a policy trained with --model.action-decoder "
+                "per_joint drives any robot"
+            )
+        return other
+
     def compile_for_training(self) -> int:
         """``--compile``: ``torch.compile`` this policy's representation models ``G`` in
         place (the same math; PyTorch compiles on the first call of each input shape).
