@@ -336,9 +336,10 @@ def minibatch_gradients(
     """The PPO loss pieces of one minibatch, with the loss's gradients added to ``.grad``.
 
     Autograd through ``evaluate_actions`` and ``ppo_loss``, unless the policy differentiates
-    itself (``ppo_gradients``: the MLP baseline, tested to match autograd).
+    itself (``ppo_gradients``: the MLP baseline, tested to match autograd; numpy, so on the
+    CPU only).
     """
-    if hasattr(policy, "ppo_gradients"):
+    if hasattr(policy, "ppo_gradients") and obs.device.type == "cpu":
         return policy.ppo_gradients(obs, actions, old_logprob, advantages, returns, old_values, p)
     new_logprob, entropy, new_values = evaluate_actions(policy, obs, actions, aux)
     out = ppo_loss(
