@@ -222,7 +222,9 @@ class NerveNetPolicy(nn.Module):
             )
         clone = object.__new__(type(self))
         nn.Module.__init__(clone)
-        clone.cfg, clone.info = self.cfg, dataclasses.replace(self.info, morphology=morphology)
+        n, f = morphology.num_nodes, morphology.feature_dim
+        clone.cfg = self.cfg
+        clone.info = EnvInfo(morphology.name, (n, f), morphology.num_actuators, morphology)
         for name in (
             "obs_normalizer",
             "F_in",
