@@ -78,6 +78,13 @@ class Morphology:
     def num_actuators(self) -> int:
         return self.num_nodes - 1
 
+    @property
+    def action_nodes(self) -> list[int]:
+        """The node each action drives, in actuator order (inverse of ``actuator_of_node``)."""
+        return [
+            int(np.nonzero(self.actuator_of_node == a)[0][0]) for a in range(self.num_actuators)
+        ]
+
     def adjacency(self, self_loops: bool = True) -> np.ndarray:
         """Returns the ``[N, N]`` bool adjacency matrix (symmetric, optional self loops)."""
         adj = np.zeros((self.num_nodes, self.num_nodes), dtype=bool)

@@ -172,10 +172,7 @@ class NerveNetPolicy(nn.Module):
         checkpoint's metadata holds; ``_indices`` moves them to the observations' device.
         """
         self.morphology, self.types = morphology, types
-        self.node_of_action = [
-            int(np.nonzero(morphology.actuator_of_node == a)[0][0])
-            for a in range(morphology.num_actuators)
-        ]
+        self.node_of_action = morphology.action_nodes
         as_tensor = lambda xs: torch.tensor(xs, dtype=torch.long)  # noqa: E731
         self.nodes_of = {
             t: as_tensor([v for v, tv in enumerate(types) if tv == t]) for t in sorted(set(types))
@@ -235,15 +232,10 @@ class NerveNetPolicy(nn.Module):
             "critic",
         ):
             setattr(clone, name, getattr(self, name))
-        log_std = []
-        for a in range(morphology.num_actuators):
-            v = int(np.nonzero(morphology.actuator_of_node == a)[0][0])
-            same = [i for i, node in enumerate(self.node_of_action) if self.types[node] == types[v]]
-            log_std.append(
-                self.log_std.detach()[same or list(range(len(self.node_of_action)))].mean()
-            )
-        clone.log_std = nn.Parameter(torch.stack(log_std))
+        from turret.nn.nervenet_init import log_std_by_type
+
         clone._bind(morphology, types, edges)
+        clone.log_std = nn.Parameter(log_std_by_type(self, clone))
         return clone
 
     # ------------------------------------------------------------------ forward
@@ -307,16 +299,12 @@ class NerveNetPolicy(nn.Module):
         return initialise_from(self, source)
 
 
-def make_nervenet_policy(info: EnvInfo, cfg: NerveNetConfig) -> NerveNetPolicy:
-    return NerveNetPolicy(info, cfg)
-
-
 register_method(
     MethodSpec(
         name="nervenet",
         obs_mode="graph",
         config_cls=NerveNetConfig,
-        factory=make_nervenet_policy,
+        factory=NerveNetPolicy,
         description="NerveNet: typed message passing with GRU updates (Wang et al. 2018)",
     )
 )
@@ -325,7 +313,7 @@ register_method(
         name="snowflake",
         obs_mode="graph",
         config_cls=SnowflakeConfig,
-        factory=make_nervenet_policy,
+        factory=NerveNetPolicy,
         description="Snowflake: NerveNet with all but the GRUs frozen (Blake et al. 2021)",
     )
 )

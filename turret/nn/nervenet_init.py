@@ -23,6 +23,23 @@ from turret.errors import CheckpointError
 TYPED = ("F_in", "type_embedding", "messages", "gru", "F_out")
 
 
+def log_std_by_type(source: nn.Module, target: nn.Module) -> torch.Tensor:
+    """``[A_target]``: each target joint's log-std, the source's mean over its joints of the
+    same node type (over all its joints for a type it lacks)."""
+    log_std = source.log_std.detach()
+    per_type: dict[str, list[int]] = {}
+    for a, v in enumerate(source.node_of_action):
+        per_type.setdefault(source.types[v], []).append(a)
+    return torch.stack(
+        [
+            log_std[per_type[target.types[v]]].mean()
+            if target.types[v] in per_type
+            else log_std.mean()
+            for v in target.node_of_action
+        ]
+    )
+
+
 def initialise_from(target: nn.Module, source: nn.Module) -> dict[str, Any]:
     """Copies ``source``'s weights into ``target`` where their roles match.
 
@@ -52,13 +69,7 @@ def initialise_from(target: nn.Module, source: nn.Module) -> dict[str, Any]:
                 for n in names:
                     dst[n].copy_(src[n])
                 copied += names
-        per_type: dict[str, list[float]] = {}
-        for a, v in enumerate(source.node_of_action):
-            per_type.setdefault(source.types[v], []).append(float(source.log_std[a]))
-        overall = float(source.log_std.mean())
-        for a, v in enumerate(target.node_of_action):
-            values = per_type.get(target.types[v])
-            target.log_std[a] = sum(values) / len(values) if values else overall
+        target.log_std.copy_(log_std_by_type(source, target))
         copied.append("log_std")
     networks = [n for n in copied if n.split(".")[0] in ("F_in", "messages", "gru", "F_out")]
     if not networks:

@@ -229,9 +229,7 @@ class SWATPolicy(nn.Module):
         self.actor = SWATEncoder(F, 1, cfg)
         self.critic = SWATEncoder(F, 1, cfg)
         self.log_std = nn.Parameter(torch.full((info.action_dim,), float(cfg.log_std_init)))
-        node_of_action = [
-            int(np.nonzero(m.actuator_of_node == a)[0][0]) for a in range(m.num_actuators)
-        ]
+        node_of_action = m.action_nodes
         positions = traversal_positions(children_of(m))
         relation = relation_features(m, cfg.ppr_damping).astype(np.float32)
         # Buffers (they move with .to(device)); not saved, since the morphology rebuilds them.
@@ -284,16 +282,12 @@ class SWATPolicy(nn.Module):
         return {"copied": list(dst), "fresh": []}
 
 
-def make_swat_policy(info: EnvInfo, cfg: SWATConfig) -> SWATPolicy:
-    return SWATPolicy(info, cfg)
-
-
 register_method(
     MethodSpec(
         name="swat",
         obs_mode="graph",
         config_cls=SWATConfig,
-        factory=make_swat_policy,
+        factory=SWATPolicy,
         description="SWAT: structure-aware transformer (Hong et al. 2022)",
     )
 )
