@@ -83,6 +83,16 @@ def test_eval_prints_mean_std_min_max(finished_run, capsys):
     assert 0 <= std <= (hi - lo) / 2 + 0.01  # a population std is at most half the range
 
 
+def test_eval_takes_a_zoo_name_and_matches_the_evaluation_by_path(capsys):
+    from turret.experiments.zoo import ZOO_DIR
+
+    args = ["--episodes", "1", "--seed", "3", "--env-kwargs", '{"max_episode_steps": 50}']
+    main(["eval", "--run", "Hopper", *args])
+    by_name = capsys.readouterr().out
+    main(["eval", "--run", str(ZOO_DIR / "Hopper"), *args])
+    assert "return over 1 episodes" in by_name and by_name == capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     "flags, message",
     [

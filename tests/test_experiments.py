@@ -16,6 +16,7 @@ from turret.algos.ppo import TIME_COLUMNS
 from turret.errors import CheckpointError, ConfigError, UnknownEnvError
 from turret.experiments.runner import run_grid, run_state
 from turret.experiments.spec import SCALES, list_specs, load_spec, plan
+from turret.nn.structured import StructuredConfig
 
 SPEC = """
 name = "tiny"
@@ -63,6 +64,23 @@ def test_every_shipped_spec_plans_at_every_scale(name, tmp_path):
     assert max(r.total_steps for r in smoke) <= 256  # CI-sized
     assert min(r.total_steps for r in plan(spec, "paper", tmp_path)) >= 10_000_000
     assert {r.seed for r in plan(spec, "paper", tmp_path)} == {1, 2, 3, 4, 5}
+
+
+def test_spec_fields_left_out_take_todays_defaults_not_a_saved_configs(tmp_path):
+    """A spec is written by a user: a model without ``preset`` is today's default network
+    (as on the command line), not the ``paper`` network that a *saved* config without the
+    key stands for."""
+    path = tmp_path / "nets.toml"
+    path.write_text(
+        SPEC.format(target="Centipede-6", method="turret", sources='"Centipede-4"', steps=64)
+        + '[methods.pj]\nmethod = "turret"\nmodel = { action_decoder = "per_joint" }\n'
+        + '[methods.tr]\nmethod = "turret-transfer"\nmodel = { target = { num_layers = 2 } }\n'
+    )
+    models = {r.label: r.model for r in plan(load_spec(path), "smoke", tmp_path)}
+    assert models["ppo"] == StructuredConfig()  # the label of the template's turret run
+    assert models["pj"] == StructuredConfig(action_decoder="per_joint")
+    assert models["tr"].target == StructuredConfig(num_layers=2)
+    assert StructuredConfig().preset == "lean"
 
 
 def test_transfer_methods_get_the_tasks_sources():

@@ -26,9 +26,15 @@ def test_zoo_entry_loads_and_matches_its_record(entry):
     path = ZOO_DIR / entry["name"]
     policy, meta = load_policy(path)
     assert isinstance(policy, TurretPolicy) and meta["method"] == "turret"
-    # trained before presets existed, i.e. with SPEC §3's network; the command says so
-    assert entry["preset"] == network_preset(meta) == policy.cfg.preset == "paper"
-    assert entry["command"].endswith("--model.preset paper")
+    # the network the command names is the one saved (the first entries were trained
+    # before presets existed, i.e. with SPEC §3's network)
+    assert entry["preset"] == network_preset(meta) == policy.cfg.preset
+    decoder = policy.cfg.action_decoder
+    assert entry.get("action_decoder", "global") == decoder
+    flags = f"--model.preset {entry['preset']}" + (
+        f" --model.action-decoder {decoder}" if decoder != "global" else ""
+    )
+    assert entry["command"].endswith(flags)
     assert meta["env"]["env_id"] == entry["env"] and meta["global_step"] == entry["steps"]
     with (path / "metrics.csv").open() as f:
         logged = [int(row["global_step"]) for row in csv.DictReader(f)]

@@ -31,16 +31,62 @@ def evaluate(
     if episodes < 1:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
     envs = VecEnv([functools.partial(make_env, env_id, obs_mode, env_kwargs)] * episodes, seed=seed)
-    obs = torch.from_numpy(envs.reset())
+    device = next(policy.parameters()).device
+    obs = torch.from_numpy(envs.reset()).to(device)
     returns = np.full(episodes, np.nan)
     running = np.zeros(episodes)
     policy.eval()
     with torch.no_grad():
         while np.isnan(returns).any():
             dist = policy.distribution(obs)
-            step = envs.step((dist.mean if deterministic else dist.sample()).numpy())
+            step = envs.step((dist.mean if deterministic else dist.sample()).cpu().numpy())
+            obs = torch.from_numpy(step.obs).to(device)
             running += step.rewards
             first_end = (step.terminated | step.truncated) & np.isnan(returns)
             returns[first_end] = running[first_end]
     envs.close()
     return returns
+
+
+#: Offset of the jumpstart's env seeds from the run's seed (training's envs use the seed).
+JUMPSTART_SEED_OFFSET = 1_000_003
+
+
+def measure_jumpstart(
+    policy: nn.Module,
+    env_id: str,
+    obs_mode: str,
+    episodes: int,
+    seed: int,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Returns of the initial policy on whole episodes: ``RUN/jumpstart.json``.
+
+    Actions are sampled, as in the first rollout, so the number is what training starts
+    from. The envs are fresh and the torch RNG is forked, so a run with the measurement
+    trains exactly like one without it (``tests/test_jumpstart.py``).
+
+    Returns:
+        ``{"episodes", "mean", "std", "returns", "deterministic", "seed"}``.
+    """
+    device = next(policy.parameters()).device
+    eval_seed = seed + JUMPSTART_SEED_OFFSET
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(eval_seed)
+        returns = evaluate(
+            policy,
+            env_id,
+            obs_mode,
+            episodes,
+            eval_seed,
+            deterministic=False,
+            env_kwargs=env_kwargs,
+        )
+    return {
+        "episodes": episodes,
+        "mean": float(returns.mean()),
+        "std": float(returns.std()),
+        "returns": [float(r) for r in returns],
+        "deterministic": False,
+        "seed": eval_seed,
+    }

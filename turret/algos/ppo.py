@@ -34,6 +34,7 @@ import torch
 from threadpoolctl import threadpool_limits
 from torch import nn
 
+from turret.algos.evaluate import measure_jumpstart
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
 from turret.algos.policy import (
@@ -113,6 +114,8 @@ def train(
         # --init-from before the run directory exists: a bad source creates nothing. When a
         # checkpoint is resumed below, it overrides these weights.
         init_report = initialise_policy(policy, spec, cfg.init_from) if cfg.init_from else None
+        if init_report is None:  # a method that starts from a source by itself (init_target)
+            init_report = getattr(policy, "init_report", None)
         policy.to(device)  # before FlatAdam, which makes the parameters views of one buffer
         if cfg.compile and hasattr(policy, "compile_for_training"):
             log.info("--compile: %d networks compile on first use", policy.compile_for_training())
@@ -130,6 +133,15 @@ def train(
         if latest is None:
             if init_report is not None:
                 atomic_write_json(run.path / "init_from.json", init_report)
+            if cfg.jumpstart_episodes:
+                if hasattr(policy, "set_training_progress"):
+                    policy.set_training_progress(0.0)  # p as in the first rollout
+                log.info("jumpstart: %d episodes of the initial policy", cfg.jumpstart_episodes)
+                jump = measure_jumpstart(
+                    policy, cfg.env, spec.obs_mode, cfg.jumpstart_episodes, cfg.seed,
+                    cfg.env_kwargs_dict,
+                )  # fmt: skip
+                atomic_write_json(run.path / "jumpstart.json", jump)
             envs.reset()
             progress = {"update": 0, "global_step": 0, "elapsed": 0.0}
         else:

@@ -8,6 +8,7 @@ seeds is the mean with a percentile-bootstrap confidence interval.
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,17 @@ def jumpstart(steps: np.ndarray, values: np.ndarray, fraction: float = 0.05) -> 
         return float("nan")
     cutoff = steps[0] + fraction * (steps[-1] - steps[0])
     return float(values[steps <= max(cutoff, steps[0])].mean())
+
+
+def run_jumpstart(run_dir: str | Path, steps: np.ndarray, values: np.ndarray) -> float:
+    """A run's jumpstart: the mean return of its initial policy over whole episodes when
+    it measured one (``RUN/jumpstart.json``, ``--jumpstart-episodes``), else
+    :func:`jumpstart` of its curve. The first update's mean return counts only the episodes
+    that finished inside it, mostly short (fallen) ones, so it understates a good start."""
+    path = Path(run_dir) / "jumpstart.json"
+    if path.is_file():
+        return float(json.loads(path.read_text())["mean"])
+    return jumpstart(steps, values)
 
 
 def area_under_curve(
@@ -110,11 +122,11 @@ def summarize(
     curves = [truncate(*read_curve(d), until_step) for d in run_dirs]
     table: dict[str, float] = {"runs": float(len(curves))}
     for name, fn in (
-        ("jumpstart", lambda s, v: jumpstart(s, v)),
-        ("auc", lambda s, v: area_under_curve(s, v, total_steps)),
-        ("final", lambda s, v: final_return(s, v)),
+        ("jumpstart", lambda d, s, v: run_jumpstart(d, s, v)),
+        ("auc", lambda d, s, v: area_under_curve(s, v, total_steps)),
+        ("final", lambda d, s, v: final_return(s, v)),
     ):
-        vals = np.array([fn(s, v) for s, v in curves])
+        vals = np.array([fn(d, s, v) for d, (s, v) in zip(run_dirs, curves, strict=True)])
         lo, hi = bootstrap_ci(vals)
         table[f"{name}_mean"] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
         table[f"{name}_std"] = float(np.nanstd(vals)) if np.isfinite(vals).any() else float("nan")

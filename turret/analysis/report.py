@@ -7,7 +7,8 @@ and its from-scratch reference.
 
 Per task and label, over seeds (rliable, Agarwal et al. 2021):
 
-* jumpstart (mean return over the first 5% of steps), AUC (mean return over training),
+* jumpstart (the initial policy's mean return over whole episodes where the run measured
+  it, ``--jumpstart-episodes``; else the mean return over the first 5% of steps), AUC (mean return over training),
   final return (last 10%): interquartile mean (IQM) with a stratified-bootstrap 95% CI;
 * time to threshold: median steps until the run's return (a 5-update moving average)
   first reaches the threshold, by default the from-scratch reference's mean final return;
@@ -32,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from turret.analysis.metrics import area_under_curve, final_return, jumpstart, read_curve
+from turret.analysis.metrics import area_under_curve, final_return, read_curve, run_jumpstart
 
 REPS = 2000
 """Bootstrap replications of every interval."""
@@ -131,10 +132,13 @@ def task_table(
 ) -> tuple[list[dict[str, Any]], float | None]:
     """One row of statistics per label of one task; returns ``(rows, threshold used)``."""
     labels = list(dict.fromkeys(r.label for r in runs))
-    curves = {lb: [read_curve(r.path) for r in runs if r.label == lb] for lb in labels}
+    paths = {lb: [r.path for r in runs if r.label == lb] for lb in labels}
+    curves = {lb: [read_curve(p) for p in ps] for lb, ps in paths.items()}
     per_run = {
         lb: {
-            "jumpstart": np.array([jumpstart(s, v) for s, v in cs]),
+            "jumpstart": np.array(
+                [run_jumpstart(p, s, v) for p, (s, v) in zip(paths[lb], cs, strict=True)]
+            ),
             "auc": np.array([area_under_curve(s, v) for s, v in cs]),
             "final": np.array([final_return(s, v) for s, v in cs]),
         }
@@ -252,8 +256,9 @@ def write_report(
         lines += [manifest["about"], ""]
     lines += [
         f"Made by `turret report {root}` from {len(runs)} runs. IQM over seeds with "
-        f"stratified-bootstrap 95% CIs (rliable, {REPS} replications). Jumpstart: mean "
-        "return over the first 5% of steps; AUC: mean return over training; final: last "
+        f"stratified-bootstrap 95% CIs (rliable, {REPS} replications). Jumpstart: the "
+        "initial policy's mean return over whole episodes (`jumpstart.json`) where a run "
+        "measured it, else the mean return over the first 5% of steps; AUC: mean return over training; final: last "
         "10%. Time to threshold: median steps until a run's 5-update moving average "
         "reaches the threshold. Transfer ratio: (AUC - AUC scratch) / |AUC scratch|"
         + (f", scratch = `{scratch}`." if scratch else " (no scratch reference)."),

@@ -17,7 +17,7 @@ class EvalConfig:
     """``turret eval --run DIR --episodes K``."""
 
     run: Path
-    """Run directory (or a model checkpoint) to evaluate."""
+    """Run directory, model checkpoint or zoo name (`turret zoo`) to evaluate."""
     episodes: int = 10
     """Number of episodes (one per env, run as a batch)."""
     seed: int = 12345
@@ -35,10 +35,10 @@ def eval_command(cfg: EvalConfig) -> None:
     import numpy as np
 
     from turret.algos.evaluate import evaluate
-    from turret.algos.loading import load_policy
+    from turret.algos.loading import load_policy, resolve_source
     from turret.persist.config import parse_env_kwargs
 
-    policy, meta = load_policy(cfg.run)
+    policy, meta = load_policy(cfg.run if cfg.run.exists() else resolve_source(str(cfg.run)))
     env_id = cfg.env or meta["env"]["env_id"]
     if env_id != meta["env"]["env_id"] and hasattr(policy, "for_morphology"):
         import turret  # zero-shot on another robot: a per-type policy (NerveNet) rebinds
@@ -107,11 +107,15 @@ def zoo_command(cfg: ZooConfig) -> None:
     if not entries:
         print("the zoo is empty")
         return
-    print(f"{'name':<14} {'env':<14} {'method':<8} {'preset':<7} {'steps':>9} {'final return':>12}")
+    print(
+        f"{'name':<16} {'env':<14} {'method':<8} {'preset':<7} {'decoder':<9} {'steps':>9} "
+        f"{'final return':>12}"
+    )
     for e in entries:
+        decoder = e.get("action_decoder") or ("global" if e.get("preset") else "-")
         print(
-            f"{e['name']:<14} {e['env']:<14} {e['method']:<8} {e.get('preset') or '-':<7} "
-            f"{e['steps']:>9,} {e['final_return']:>12.1f}"
+            f"{e['name']:<16} {e['env']:<14} {e['method']:<8} {e.get('preset') or '-':<7} "
+            f"{decoder:<9} {e['steps']:>9,} {e['final_return']:>12.1f}"
         )
     print("use one as a source: turret transfer --env TARGET --source NAME ...")
 

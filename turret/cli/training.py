@@ -17,6 +17,7 @@ from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
 from turret.nn.structured import StructuredConfig
 from turret.nn.swat import SWATConfig
 from turret.persist.config import PPOConfig, RunConfig
+from turret.transfer.config import DEFAULT_TRANSFER_PRESET
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,24 +137,30 @@ class TransferCommand:
     """Continue the run in --run-dir from its last checkpoint."""
     init_from: str | None = None
     """Start the target network from this trained policy's weights wherever they fit (a run directory or zoo name; e.g. one of the sources)."""
+    preset: str = DEFAULT_TRANSFER_PRESET
+    """Transfer preset: paper (the paper's formula exactly) or default (the transfer study's best measured configuration; docs/transfer.md says what differs and why). The options below override it."""
     weighting: Literal["distance", "performance"] = "distance"
     """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
-    p_start: float = 0.0
-    """Target independence p at the start of training."""
-    p_ramp_fraction: float = 0.5
-    """Fraction of training over which p rises linearly to 1 (then sources are dropped)."""
-    omega_temperature: float = 1.0
-    """omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller sharpens (docs/transfer.md)."""
-    omega_distance: Literal["absolute", "relative"] = "absolute"
-    """absolute: d^2 as in the paper; relative: d^2 over its mean across sources (scale-free)."""
-    mix_output: bool = False
-    """Also mix the action output layer with the sources' action means (per joint with --model.action-decoder per_joint); the paper mixes hidden layers only."""
-    lateral: Literal["convex", "additive"] = "convex"
-    """convex: z = p z + (1-p) sum_i omega_i z_i (the paper); additive: z = z + (1-p) sum_i omega_i z_i, so the target's own layers train at full rate while p is small."""
-    adapters: bool = False
-    """Learned matrices U_i^j (identity at the start) on each source's hidden pre-activations before mixing (Progressive Networks, CAT)."""
-    learn_p: bool = False
-    """p = max(schedule, a learned share) with CAT/MIKT's learnable logits (0.47 at the start)."""
+    p_start: float | None = None
+    """Target independence p at the start of training (default: from preset)."""
+    p_ramp_fraction: float | None = None
+    """Fraction of training over which p rises linearly to 1, then sources are dropped (default: from preset)."""
+    omega_temperature: float | None = None
+    """omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller sharpens (docs/transfer.md; default: from preset)."""
+    omega_distance: Literal["absolute", "relative"] | None = None
+    """absolute: d^2 as in the paper; relative: d^2 over its mean across sources (scale-free; default: from preset)."""
+    mix_output: bool | None = None
+    """Also mix the action output layer with the sources' action means (per joint with --model.action-decoder per_joint); the paper mixes hidden layers only (default: from preset)."""
+    lateral: Literal["convex", "additive"] | None = None
+    """convex: z = p z + (1-p) sum_i omega_i z_i (the paper); additive: z = z + (1-p) sum_i omega_i z_i, so the target's own layers train at full rate while p is small (default: from preset)."""
+    adapters: bool | None = None
+    """Learned matrices U_i^j (identity at the start) on each source's hidden pre-activations before mixing (Progressive Networks, CAT; default: from preset)."""
+    learn_p: bool | None = None
+    """p = max(schedule, a learned share) with CAT/MIKT's learnable logits (0.47 at the start; default: from preset)."""
+    init_target: bool | None = None
+    """Start the target network from the source with the nearest number of actions, wherever the weights fit (as --init-from does; an explicit --init-from wins; default: from preset)."""
+    jumpstart_episodes: int = 0
+    """Before the first update, run this many whole episodes of the initial (transferred) policy and write their returns to RUN/jumpstart.json (see `turret train --help`). 0 = off."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The target's structured network (``--propagation mean``: "w/o attention")."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
@@ -165,16 +172,17 @@ def transfer_command(cfg: TransferCommand) -> None:
     from turret.transfer.config import TransferConfig
 
     model = TransferConfig(
-        sources=cfg.source, weighting=cfg.weighting, p_start=cfg.p_start,
+        sources=cfg.source, preset=cfg.preset, weighting=cfg.weighting, p_start=cfg.p_start,
         p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
         omega_distance=cfg.omega_distance, mix_output=cfg.mix_output, lateral=cfg.lateral,
-        adapters=cfg.adapters, learn_p=cfg.learn_p, target=cfg.model,
+        adapters=cfg.adapters, learn_p=cfg.learn_p, init_target=cfg.init_target,
+        target=cfg.model,
     )  # fmt: skip
     run = RunConfig(
         env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",
         total_timesteps=cfg.total_timesteps,
         seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
-        init_from=cfg.init_from,
+        init_from=cfg.init_from, jumpstart_episodes=cfg.jumpstart_episodes,
     )  # fmt: skip
     _train(run, model)
 

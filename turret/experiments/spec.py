@@ -176,7 +176,9 @@ def _fill(value: Any, target: str, sources: tuple[str, ...]) -> Any:
 def plan(
     spec: ExperimentSpec, scale: str, out: str | Path, device: str | None = None
 ) -> list[PlannedRun]:
-    """Every run of ``spec`` at ``scale``, configured and checked, in a stable order.
+    """Every run of ``spec`` at ``scale``, configured and checked, in a stable order: by
+    task, then seed, then method, so that a grid stopped early has every method at its
+    first seeds.
 
     ``device`` (``RunConfig.device``) overrides the spec's for every run; it does not
     change which runs count as finished.
@@ -221,7 +223,7 @@ def plan(
             for source in [*model.get("sources", []), *filter(None, [m["run"].get("init_from")])]:
                 resolve_source(source)
             try:
-                model_cfg = from_dict(method.config_cls, model)
+                model_cfg = from_dict(method.config_cls, model, saved=False)
             except (TypeError, ValueError) as e:
                 raise ConfigError(f"{spec.path} [methods.{label}] model: {e}") from e
             run_fields = _merge(s.get("run", {}), m["run"])
@@ -237,11 +239,13 @@ def plan(
                 p = PlannedRun(target, label, seed, None, model_cfg)  # type: ignore[arg-type]
                 fields["run_dir"] = str(out / p.key)
                 try:
-                    run_cfg = from_dict(RunConfig, fields)
+                    run_cfg = from_dict(RunConfig, fields, saved=False)
                     validate(run_cfg)
                 except TurretError:
                     raise
                 except (TypeError, ValueError) as e:
                     raise ConfigError(f"{spec.path} [methods.{label}] run: {e}") from e
                 runs.append(dataclasses.replace(p, run=run_cfg))
+    seeds = list(s.get("seeds", [1]))
+    runs.sort(key=lambda r: (tasks.index(r.task), seeds.index(r.seed)))  # stable: labels keep
     return runs

@@ -78,18 +78,23 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     steps, returns = read_curve(dest)
     run = config.get("run", config)
     preset = network_preset(meta)
+    decoder = (meta.get("model_config") or {}).get("action_decoder")
+    model_flags = (f" --model.preset {preset}" if preset else "") + (
+        f" --model.action-decoder {decoder}" if decoder and decoder != "global" else ""
+    )
     entry = {
         "name": name,
         "env": meta["env"]["env_id"],
         "method": meta["method"],
         "preset": preset,
+        "action_decoder": decoder,
         "steps": int(model_step if model_step is not None else (steps[-1] if len(steps) else 0)),
         "planned_steps": int(run.get("total_timesteps", 0)),
         "final_return": round(final_return(steps, returns), 1),
         "command": (
             f"turret train --env {run.get('env')} --method {run.get('method')} "
             f"--total-timesteps {run.get('total_timesteps')} --seed {run.get('seed')} "
-            f"--num-envs {run.get('num_envs')}" + (f" --model.preset {preset}" if preset else "")
+            f"--num-envs {run.get('num_envs')}{model_flags}"
         ),
         "code_version": meta.get("code_version"),
     }

@@ -97,6 +97,8 @@ class RunConfig:
     """Where the networks train: cpu (fastest for these small networks with few envs), cuda, or auto (cuda if torch sees a GPU). Environments always step on the CPU. A run may resume on another device; its numbers then differ from an uninterrupted run's in the last bits (other kernels, another sampling RNG)."""
     compile: bool = False
     """torch.compile the structured networks' representation models G (method turret and the transfer): the same math, 20-60 s of compiling at the start, then faster minibatches and rollouts (docs/structured_policy.md); off by default since short runs lose. Methods without it ignore it."""
+    jumpstart_episodes: int = 0
+    """Before the first update, run this many whole episodes of the initial policy (sampling, as in training, on envs and an RNG of their own, so training is unchanged) and write their returns to RUN/jumpstart.json: a transfer's jumpstart without the bias of the first update's few, mostly short, finished episodes. 0 = off."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
 
@@ -108,6 +110,7 @@ class RunConfig:
         "env_threads",
         "device",
         "compile",
+        "jumpstart_episodes",
     )
 
     @property
@@ -171,6 +174,10 @@ def validate(cfg: RunConfig) -> None:
     for name, value in positive.items():
         if not value > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if cfg.jumpstart_episodes < 0:
+        raise ConfigError(
+            f"--jumpstart-episodes must be >= 0 (0 = off), got {cfg.jumpstart_episodes}"
+        )
     if cfg.env_threads < 0:
         raise ConfigError(f"--env-threads must be >= 0 (0 = automatic), got {cfg.env_threads}")
     if p.steps_per_update % cfg.num_envs:
@@ -226,37 +233,43 @@ def field_defaults(cls: type) -> dict[str, Any]:
     return out
 
 
-def _convert(tp: Any, value: Any) -> Any:
+def _convert(tp: Any, value: Any, saved: bool) -> Any:
     if value is None:
         return None
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _convert(args[0], value) if len(args) == 1 else value
+        return _convert(args[0], value, saved) if len(args) == 1 else value
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value)
+        return from_dict(tp, value, saved=saved)
     if tp is Path:
         return Path(value)
     if origin is tuple and isinstance(value, list):
         args = typing.get_args(tp)
         inner = args[0] if args else Any
-        return tuple(_convert(inner, v) for v in value)
+        return tuple(_convert(inner, v, saved) for v in value)
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     return value
 
 
-def from_dict(cls: type, data: dict[str, Any]) -> Any:
+def from_dict(cls: type, data: dict[str, Any], *, saved: bool = True) -> Any:
     """Rebuilds a config dataclass from ``to_dict``'s output.
+
+    Args:
+        saved: ``data`` was saved by a run (``config.json``, ``model.json``): a class with
+            ``upgrade_dict`` (``StructuredConfig``) reads a dict from before its presets as
+            what it meant then (``paper``). ``False`` for configs a user writes (experiment
+            specs): a missing key takes today's default, as on the command line.
 
     Raises:
         ConfigError: a key is not a field of ``cls``.
     """
-    if hasattr(cls, "upgrade_dict"):  # a config saved by an older version (StructuredConfig)
+    if saved and hasattr(cls, "upgrade_dict"):  # saved by an older version
         data = cls.upgrade_dict(data)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"{cls.__name__} has no field(s) {unknown}; known: {sorted(names)}")
     hints = typing.get_type_hints(cls)
-    return cls(**{k: _convert(hints[k], v) for k, v in data.items()})
+    return cls(**{k: _convert(hints[k], v, saved) for k, v in data.items()})

@@ -11,39 +11,67 @@ from turret.nn.structured import StructuredConfig
 #: Values of ``TransferConfig.omega_distance`` (and ``turret omega --distance``).
 OMEGA_DISTANCES = ("absolute", "relative")
 
+#: What each ``TransferConfig.preset`` sets; a field given explicitly overrides it.
+#: ``paper`` is the formula of the paper (SPEC §4) exactly as the project had it before
+#: presets; the default is the transfer study's best measured configuration
+#: (docs/transfer_study.md).
+TRANSFER_PRESETS: dict[str, dict[str, object]] = {
+    "paper": {
+        "p_start": 0.0,
+        "p_ramp_fraction": 0.5,
+        "omega_temperature": 1.0,
+        "omega_distance": "absolute",
+        "mix_output": False,
+        "lateral": "convex",
+        "adapters": False,
+        "learn_p": False,
+        "init_target": False,
+    },
+}
+DEFAULT_TRANSFER_PRESET = "paper"
+
 
 @dataclasses.dataclass(frozen=True)
 class TransferConfig:
-    """The ``turret-transfer`` method: a target structured policy plus frozen sources."""
+    """The ``turret-transfer`` method: a target structured policy plus frozen sources.
+
+    ``preset`` fills every field left at ``None`` (``TRANSFER_PRESETS``); the stored config
+    is always concrete.
+    """
 
     sources: tuple[str, ...] = ()
     """Source policies: run directories of ``turret train --method turret`` or zoo names
     (``turret zoo``). Any number >= 1, of any robots."""
+    preset: str = DEFAULT_TRANSFER_PRESET
+    """Transfer preset: paper (the paper's formula exactly) or the project's default; explicit options override it (docs/transfer.md)."""
     weighting: Literal["distance", "performance"] = "distance"
     """``distance``: TURRET's per-state omega from embedding distances. ``performance``:
     the "w/o distance" ablation, omega from each source's mean return on the target."""
-    p_start: float = 0.0
-    """Target independence p at the start of training."""
-    p_ramp_fraction: float = 0.5
+    p_start: float | None = None
+    """Target independence p at the start of training (default: from preset)."""
+    p_ramp_fraction: float | None = None
     """Fraction of training over which p rises linearly to 1; afterwards the sources are
-    no longer evaluated and the policy is the plain target network."""
+    no longer evaluated and the policy is the plain target network (default: from preset)."""
     eps: float = 1e-8
     """Added to squared embedding distances before inverting them."""
-    omega_temperature: float = 1.0
+    omega_temperature: float | None = None
     """``distance`` weighting: omega = softmax(1 / (tau * d^2)); 1 is the paper, smaller
-    sharpens omega when embeddings are far apart (an extension, docs/transfer.md)."""
-    omega_distance: Literal["absolute", "relative"] = "absolute"
+    sharpens omega when embeddings are far apart (an extension, docs/transfer.md; default:
+    from preset)."""
+    omega_distance: Literal["absolute", "relative"] | None = None
     """``distance`` weighting: ``absolute`` inverts d_i^2 as the paper does; ``relative``
     inverts d_i^2 / mean over sources of d^2 at the same state, so omega does not depend
-    on the embedding scale (an extension, docs/transfer.md)."""
-    mix_output: bool = False
-    """Also mix the action output layer, ``mu = p * mu + (1 - p) * sum_i omega_i mu_i`` (an extension: per joint with ``action_decoder="per_joint"``; with the global decoder the sources need the target's number of actions)."""
-    lateral: Literal["convex", "additive"] = "convex"
-    """How a layer mixes: ``convex`` z = p z + (1 - p) sum_i omega_i z_i (the paper; the target's own layers get gradients scaled by p); ``additive`` z = z + (1 - p) sum_i omega_i z_i (the target's layers train at full rate from the first update; an extension for the transfer study)."""
-    adapters: bool = False
-    """Pass each source's hidden pre-activations through a learned matrix U_i^j, initialised to the identity, before mixing (Progressive Networks, CAT; an extension)."""
-    learn_p: bool = False
-    """p = max(schedule, softmax(theta)_0) with two learned logits theta initialised at (-0.1, 0.01) as in CAT/MIKT (0.47 at the start); the schedule still takes p to 1 and removes the sources (an extension)."""
+    on the embedding scale (an extension, docs/transfer.md; default: from preset)."""
+    mix_output: bool | None = None
+    """Also mix the action output layer, ``mu = p * mu + (1 - p) * sum_i omega_i mu_i`` (an extension: per joint with ``action_decoder="per_joint"``; with the global decoder the sources need the target's number of actions; default: from preset)."""
+    lateral: Literal["convex", "additive"] | None = None
+    """How a layer mixes: ``convex`` z = p z + (1 - p) sum_i omega_i z_i (the paper; the target's own layers get gradients scaled by p); ``additive`` z = z + (1 - p) sum_i omega_i z_i (the target's layers train at full rate from the first update; an extension; default: from preset)."""
+    adapters: bool | None = None
+    """Pass each source's hidden pre-activations through a learned matrix U_i^j, initialised to the identity, before mixing (Progressive Networks, CAT; an extension; default: from preset)."""
+    learn_p: bool | None = None
+    """p = max(schedule, softmax(theta)_0) with two learned logits theta initialised at (-0.1, 0.01) as in CAT/MIKT (0.47 at the start); the schedule still takes p to 1 and removes the sources (an extension; default: from preset)."""
+    init_target: bool | None = None
+    """Start the target network from a source's weights wherever they fit (``--init-from``'s copy: G, hidden layers, per-joint output, normaliser, log-std), from the source whose robot's number of actions is nearest the target's (the first listed on a tie); RUN/init_from.json says what was copied (an extension; default: from preset)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -54,6 +82,14 @@ class TransferConfig:
     """The target's structured network (``propagation="mean"``: "w/o attention")."""
 
     def __post_init__(self) -> None:
+        if self.preset not in TRANSFER_PRESETS:
+            raise ConfigError(
+                f"unknown transfer preset {self.preset!r}; choose one of "
+                f"{', '.join(TRANSFER_PRESETS)} (--preset)"
+            )
+        for name, value in TRANSFER_PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)  # frozen: filled once, here
         if not self.sources:
             raise ConfigError(
                 "transfer needs at least one source: pass --source RUN_DIR or --source "
@@ -83,3 +119,28 @@ class TransferConfig:
             raise ConfigError(f"p_ramp_fraction must be in [0, 1], got {self.p_ramp_fraction}")
         if self.eps <= 0 or self.perf_episodes < 1 or self.perf_max_steps < 1:
             raise ConfigError("eps, perf_episodes and perf_max_steps must be positive")
+
+    @classmethod
+    def legacy_defaults(cls) -> dict:
+        """What a config saved before transfer presets stands for: the ``paper`` formula
+        (keys it lacks, such as ``preset`` and ``init_target``, take the paper's values);
+        its target network reads as ``StructuredConfig``'s saved configs do."""
+        fields = {
+            f.name: f.default
+            for f in dataclasses.fields(cls)
+            if f.default is not dataclasses.MISSING
+        }
+        return {
+            **fields,
+            **TRANSFER_PRESETS["paper"],
+            "preset": "paper",
+            "target": StructuredConfig.legacy_defaults(),
+        }
+
+    @classmethod
+    def upgrade_dict(cls, d: dict) -> dict:
+        """A saved config in today's form (``turret.persist.config.from_dict``)."""
+        if "preset" in d:
+            return dict(d)
+        legacy = {k: v for k, v in cls.legacy_defaults().items() if k != "target"}
+        return {**legacy, **d}

@@ -101,6 +101,8 @@ class TransferPolicy(nn.Module):
         self.register_buffer("perf_omega", torch.full((len(sources),), 1.0 / len(sources)))
         self.register_buffer("perf_evaluations", torch.tensor(0, dtype=torch.int64))
         self._eval_env = None
+        self.init_report: dict | None = None
+        """What ``TransferConfig.init_target`` copied into the target (``RUN/init_from.json``)."""
         self.changed_sources: list[str] = []
         """Sources whose weights on disk differ from the run's saved copies (see
         ``load_state_dict``)."""

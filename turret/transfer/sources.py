@@ -74,7 +74,18 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
             )
         sources.append(policy)
         names.append(meta["env"]["env_id"])
-    return TransferPolicy(target, sources, names, cfg, env_info.env_id, env_info.env_kwargs)
+    policy = TransferPolicy(target, sources, names, cfg, env_info.env_id, env_info.env_kwargs)
+    if cfg.init_target:
+        i = nearest_source(sources, target.log_std.numel())
+        policy.init_report = {"source": cfg.sources[i], **target.initialise_from(sources[i])}
+    return policy
+
+
+def nearest_source(sources: list[TurretPolicy], action_dim: int) -> int:
+    """Index of the source whose robot's number of actions is nearest ``action_dim`` (the
+    first on a tie): the one ``TransferConfig.init_target`` starts the target from."""
+    gaps = [abs(s.log_std.numel() - action_dim) for s in sources]
+    return gaps.index(min(gaps))
 
 
 register_method(

@@ -1,0 +1,69 @@
+"""``--jumpstart-episodes``: the initial policy's return on whole episodes, without side effects."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_init_from import _info
+from tests.test_ppo_train import metric_rows, tiny
+from tests.test_presets import _tiny_turret
+from turret.algos.evaluate import JUMPSTART_SEED_OFFSET, evaluate
+from turret.algos.loading import load_policy
+from turret.algos.ppo import train
+from turret.analysis.metrics import jumpstart, run_jumpstart
+from turret.errors import ConfigError
+from turret.nn.structured import StructuredConfig, make_turret_policy
+from turret.persist.checkpoint import policy_meta, save_policy
+from turret.persist.config import PPOConfig, RunConfig
+
+
+def test_measuring_the_jumpstart_leaves_training_unchanged(tmp_path):
+    train(tiny(tmp_path / "plain"))
+    train(tiny(tmp_path / "measured", jumpstart_episodes=3))
+    assert metric_rows(tmp_path / "plain") == metric_rows(tmp_path / "measured")
+    assert not (tmp_path / "plain" / "jumpstart.json").exists()
+    jump = json.loads((tmp_path / "measured" / "jumpstart.json").read_text())
+    assert jump["episodes"] == 3 and len(jump["returns"]) == 3
+    assert jump["mean"] == pytest.approx(np.mean(jump["returns"]))
+    assert jump["seed"] == 3 + JUMPSTART_SEED_OFFSET and jump["deterministic"] is False
+
+
+def test_jumpstart_is_the_initial_policys_return(tmp_path):
+    """Fine-tuned from a policy of the same robot and network, the jumpstart is that policy's
+    sampled return on the same episodes; a fresh network's differs."""
+    small = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(8,))
+    info = _info("Hopper")
+    torch.manual_seed(5)
+    source = make_turret_policy(info, small)
+    with torch.no_grad():  # a source unlike any fresh network: it pushes every joint hard
+        source.actor.F_out.layers[-1].bias.fill_(0.8)
+    (tmp_path / "src").mkdir()
+    save_policy(tmp_path / "src" / "model", source, policy_meta("turret", small, info, "graph"))
+    kw = dict(env="Hopper", jumpstart_episodes=4)
+    train(_tiny_turret(tmp_path / "ft", init_from=str(tmp_path / "src"), **kw), small)
+    train(_tiny_turret(tmp_path / "scratch", **kw), small)
+    ft = json.loads((tmp_path / "ft" / "jumpstart.json").read_text())
+    scratch = json.loads((tmp_path / "scratch" / "jumpstart.json").read_text())
+
+    policy, _ = load_policy(tmp_path / "src")
+    with torch.random.fork_rng():
+        torch.manual_seed(ft["seed"])
+        expected = evaluate(policy, "Hopper", "graph", 4, ft["seed"], deterministic=False)
+    np.testing.assert_allclose(ft["returns"], expected, rtol=1e-6)
+    assert not np.allclose(ft["returns"], scratch["returns"])
+
+
+def test_run_jumpstart_prefers_the_measured_value(tmp_path):
+    steps, values = np.array([1.0, 2.0, 3.0]), np.array([-5.0, 1.0, 2.0])
+    assert run_jumpstart(tmp_path, steps, values) == jumpstart(steps, values) == -5.0
+    (tmp_path / "jumpstart.json").write_text(json.dumps({"mean": 42.5}))
+    assert run_jumpstart(tmp_path, steps, values) == 42.5
+
+
+def test_negative_jumpstart_episodes_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="jumpstart-episodes"):
+        train(RunConfig(run_dir=tmp_path, jumpstart_episodes=-1, ppo=PPOConfig()))
