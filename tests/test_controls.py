@@ -46,3 +46,17 @@ def test_untrained_source_is_the_zoo_architecture_with_random_weights(tmp_path, 
         TransferConfig(sources=(str(out), "Centipede-4"), target=StructuredConfig(preset="paper")),
     )
     assert len(policy.sources) == 2
+
+
+def test_log_std_from_copies_the_trained_std_and_refuses_another_robot(tmp_path, capsys):
+    base = ["untrained", "--env", "Centipede-4", "--model.preset", "paper"]
+    main([*base, "--run-dir", str(tmp_path / "std"), "--log-std-from", "Centipede-4"])
+    noise, meta = load_policy(tmp_path / "std")
+    zoo, _ = load_policy(ZOO_DIR / "Centipede-4")
+    assert torch.equal(noise.log_std, zoo.log_std) and float(zoo.log_std.mean()) < -0.5
+    assert meta["untrained"]["log_std_from"] == "Centipede-4"
+    assert not torch.equal(noise.obs_normalizer.mean, zoo.obs_normalizer.mean)  # not asked
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main([*base, "--run-dir", str(tmp_path / "bad"), "--log-std-from", "Centipede-6"])
+    assert "needs a policy of the same robot" in capsys.readouterr().err

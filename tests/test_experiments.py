@@ -83,6 +83,21 @@ def test_spec_fields_left_out_take_todays_defaults_not_a_saved_configs(tmp_path)
     assert StructuredConfig().preset == "lean"
 
 
+def test_methods_and_seeds_select_a_part_of_the_grid_and_unknown_ones_are_named(tmp_path):
+    from turret.cli.grids import select
+
+    path = tmp_path / "two.toml"
+    path.write_text(_spec(tmp_path).read_text() + '[methods.turret]\nmethod = "turret"\n')
+    runs = plan(load_spec(path), "smoke", tmp_path)
+    assert [r.key for r in runs] == [f"Hopper/{m}__s{s}" for s in (1, 2) for m in ("ppo", "turret")]
+    assert [r.key for r in select(runs, ("turret",), (2,))] == ["Hopper/turret__s2"]
+    assert select(runs, (), ()) == runs
+    with pytest.raises(ConfigError, match=r"--methods: \['mlp'\] not in .* ppo, turret"):
+        select(runs, ("mlp",), ())
+    with pytest.raises(ConfigError, match=r"--seeds: \[7\] not in .* 1, 2"):
+        select(runs, (), (7,))
+
+
 def test_transfer_methods_get_the_tasks_sources():
     runs = plan(load_spec("morphology-transfer"), "paper", "out")
     by_task = {r.task: r.model.sources for r in runs if r.run.method == "turret-transfer"}

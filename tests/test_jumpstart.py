@@ -67,3 +67,22 @@ def test_run_jumpstart_prefers_the_measured_value(tmp_path):
 def test_negative_jumpstart_episodes_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="jumpstart-episodes"):
         train(RunConfig(run_dir=tmp_path, jumpstart_episodes=-1, ppo=PPOConfig()))
+
+
+def test_episode_reward_terms_add_up_to_the_return():
+    from turret.algos.evaluate import evaluate_episodes
+
+    small = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(8,))
+    torch.manual_seed(0)
+    policy = make_turret_policy(_info("Centipede-4"), small)
+    kw = {"max_episode_steps": 40}
+    torch.manual_seed(1)
+    out = evaluate_episodes(policy, "Centipede-4", "graph", 3, 7, False, kw)
+    terms = [k for k in out if k.startswith("reward_")]
+    assert set(terms) == {"reward_forward", "reward_survive", "reward_ctrl", "reward_contact"}
+    np.testing.assert_allclose(sum(out[k] for k in terms), out["return"], rtol=1e-9)
+    assert ((out["length"] >= 1) & (out["length"] <= 40)).all()
+    assert (out["reward_survive"] <= out["length"]).all() and (out["reward_ctrl"] < 0).all()
+    torch.manual_seed(1)
+    same = evaluate(policy, "Centipede-4", "graph", 3, 7, False, kw)
+    np.testing.assert_array_equal(same, out["return"])

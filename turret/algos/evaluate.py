@@ -28,24 +28,52 @@ def evaluate(
         deterministic: Act with the distribution's mean instead of sampling.
         env_kwargs: Env constructor arguments (as in training; see ``RunConfig.env_kwargs``).
     """
+    return evaluate_episodes(policy, env_id, obs_mode, episodes, seed, deterministic, env_kwargs)[
+        "return"
+    ]
+
+
+def evaluate_episodes(
+    policy: nn.Module,
+    env_id: str,
+    obs_mode: str,
+    episodes: int,
+    seed: int = 0,
+    deterministic: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, np.ndarray]:
+    """``evaluate`` with each episode's length and reward terms: ``{"return", "length",
+    "reward_forward", ...}``, each ``[episodes]``.
+
+    The reward terms are the env's ``info["reward_*"]`` summed over the episode (the
+    turret robots report forward, survive, ctrl and contact). They tell walking from
+    standing: on the Centipedes, 1 per step alive is most of the return of a policy that
+    stands still.
+    """
     if episodes < 1:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
     envs = VecEnv([functools.partial(make_env, env_id, obs_mode, env_kwargs)] * episodes, seed=seed)
     device = next(policy.parameters()).device
     obs = torch.from_numpy(envs.reset()).to(device)
-    returns = np.full(episodes, np.nan)
-    running = np.zeros(episodes)
+    returns, lengths = np.full(episodes, np.nan), np.zeros(episodes)
+    running, terms = np.zeros(episodes), {}
     policy.eval()
     with torch.no_grad():
         while np.isnan(returns).any():
+            open_ = np.isnan(returns)
             dist = policy.distribution(obs)
             step = envs.step((dist.mean if deterministic else dist.sample()).cpu().numpy())
             obs = torch.from_numpy(step.obs).to(device)
             running += step.rewards
-            first_end = (step.terminated | step.truncated) & np.isnan(returns)
+            lengths += open_
+            for i in np.flatnonzero(open_):
+                for key, value in envs.infos[i].items():
+                    if key.startswith("reward_"):
+                        terms.setdefault(key, np.zeros(episodes))[i] += float(value)
+            first_end = (step.terminated | step.truncated) & open_
             returns[first_end] = running[first_end]
     envs.close()
-    return returns
+    return {"return": returns, "length": lengths, **terms}
 
 
 #: Offset of the jumpstart's env seeds from the run's seed (training's envs use the seed).
@@ -67,13 +95,14 @@ def measure_jumpstart(
     trains exactly like one without it (``tests/test_jumpstart.py``).
 
     Returns:
-        ``{"episodes", "mean", "std", "returns", "deterministic", "seed"}``.
+        ``{"episodes", "mean", "std", "returns", "terms", "deterministic", "seed"}``;
+        ``terms``: the mean episode length and reward terms (``evaluate_episodes``).
     """
     device = next(policy.parameters()).device
     eval_seed = seed + JUMPSTART_SEED_OFFSET
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(eval_seed)
-        returns = evaluate(
+        result = evaluate_episodes(
             policy,
             env_id,
             obs_mode,
@@ -82,11 +111,13 @@ def measure_jumpstart(
             deterministic=False,
             env_kwargs=env_kwargs,
         )
+    returns = result["return"]
     return {
         "episodes": episodes,
         "mean": float(returns.mean()),
         "std": float(returns.std()),
         "returns": [float(r) for r in returns],
+        "terms": {k: float(v.mean()) for k, v in result.items() if k != "return"},
         "deterministic": False,
         "seed": eval_seed,
     }

@@ -220,6 +220,8 @@ class VecEnv:
         self._explore_gap = self.EXPLORE_EVERY
         self._next_explore = self.EXPLORE_EVERY
         self._actions = np.zeros((e, self.action_dim), dtype=np.float64)
+        self.infos: list[dict[str, Any]] = [{} for _ in range(e)]
+        """Each env's ``info`` of the last step (before an automatic reset)."""
 
     def reset(self) -> np.ndarray:
         """Seeds and resets every env; returns the ``[E, *obs_shape]`` observation buffer."""
@@ -234,7 +236,7 @@ class VecEnv:
     def _step_slice(self, indices: range) -> None:
         for i in indices:
             env = self.envs[i]
-            obs, reward, terminated, truncated, _ = env.step(self._actions[i])
+            obs, reward, terminated, truncated, self.infos[i] = env.step(self._actions[i])
             self._next_obs[i] = obs
             self._rewards[i] = reward
             self._terminated[i] = terminated

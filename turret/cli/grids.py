@@ -30,8 +30,33 @@ class ExperimentConfig:
     """Runs trained at a time (default: one per CPU core; with --ray-address: as many as the cluster schedules)."""
     device: Literal["cpu", "cuda", "auto"] | None = None
     """Where every run's networks train (see `turret train --help`); default: the spec's (cpu)."""
+    methods: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """Run only this method label of the spec (repeat the flag for several; default: all): a part of a grid now, the rest later into the same --out."""
+    seeds: Annotated[tuple[int, ...], tyro.conf.UseAppendAction] = ()
+    """Run only this seed of the scale (repeat the flag for several; default: all)."""
     dry_run: bool = False
     """List the planned runs and their state (new, partial, finished) without training."""
+
+
+def select(runs: list, methods: tuple[str, ...], seeds: tuple[int, ...]) -> list:
+    """The planned runs of the given method labels and seeds (all where a tuple is empty).
+
+    Raises:
+        ConfigError: a label or seed the plan does not have (the message lists them).
+    """
+    for flag, asked, known in (
+        ("--methods", methods, list(dict.fromkeys(r.label for r in runs))),
+        ("--seeds", seeds, sorted({r.seed for r in runs})),
+    ):
+        unknown = [a for a in asked if a not in known]
+        if unknown:
+            raise ConfigError(
+                f"{flag}: {unknown} not in this experiment at this scale; it has "
+                f"{', '.join(map(str, known))}"
+            )
+    return [
+        r for r in runs if (not methods or r.label in methods) and (not seeds or r.seed in seeds)
+    ]
 
 
 def experiment_command(cfg: ExperimentConfig) -> None:
@@ -43,7 +68,7 @@ def experiment_command(cfg: ExperimentConfig) -> None:
 
     spec = load_spec(cfg.name)
     out = cfg.out or Path("runs/experiments") / spec.name / cfg.scale
-    runs = plan(spec, cfg.scale, out, cfg.device)
+    runs = select(plan(spec, cfg.scale, out, cfg.device), cfg.methods, cfg.seeds)
     if cfg.device is not None:
         from turret.algos.ppo import resolve_device
 

@@ -34,7 +34,7 @@ def eval_command(cfg: EvalConfig) -> None:
     """Evaluate a trained policy and print the mean and std of its return."""
     import numpy as np
 
-    from turret.algos.evaluate import evaluate
+    from turret.algos.evaluate import evaluate_episodes
     from turret.algos.loading import load_policy, resolve_source
     from turret.persist.config import parse_env_kwargs
 
@@ -50,7 +50,7 @@ def eval_command(cfg: EvalConfig) -> None:
     else:
         same_env = env_id == meta["env"]["env_id"]
         env_kwargs = meta["env"].get("env_kwargs", {}) if same_env else {}
-    returns = evaluate(
+    result = evaluate_episodes(
         policy,
         env_id,
         meta["env"]["obs_mode"],
@@ -59,11 +59,16 @@ def eval_command(cfg: EvalConfig) -> None:
         not cfg.stochastic,
         env_kwargs,
     )
+    returns = result["return"]
     print(f"{env_id}: {meta['method']} after {meta.get('global_step', '?')} steps")
     print(
         f"return over {cfg.episodes} episodes: mean {np.mean(returns):.2f}  std {np.std(returns):.2f}"
         f"  min {np.min(returns):.2f}  max {np.max(returns):.2f}"
     )
+    terms = {k.removeprefix("reward_"): v for k, v in result.items() if k.startswith("reward_")}
+    parts = [f"length {np.mean(result['length']):.0f}"]
+    parts += [f"{name} {np.mean(v):.2f}" for name, v in terms.items()]
+    print("per episode, mean: " + "  ".join(parts))
 
 
 @dataclasses.dataclass(frozen=True)

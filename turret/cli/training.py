@@ -199,6 +199,8 @@ class UntrainedConfig:
     """Seed of the random weights."""
     normaliser_from: str | None = None
     """Copy this trained policy's observation normaliser (run directory or zoo name), so only the weights differ from it."""
+    log_std_from: str | None = None
+    """Copy this trained policy's log-std too (same robot): the noise control of a fine-tune (--init-from, init_target), which starts with the source's std."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The network (match the sources it stands in for, e.g. --model.preset paper for the zoo's)."""
 
@@ -207,7 +209,9 @@ def untrained_command(cfg: UntrainedConfig) -> None:
     """Save an untrained structured policy: the noise-source control of a transfer."""
     from turret.experiments.controls import save_untrained
 
-    path = save_untrained(cfg.env, cfg.run_dir, cfg.model, cfg.seed, cfg.normaliser_from)
+    path = save_untrained(
+        cfg.env, cfg.run_dir, cfg.model, cfg.seed, cfg.normaliser_from, cfg.log_std_from
+    )
     print(f"untrained {cfg.model.preset} policy for {cfg.env}: {path}")
 
 

@@ -10,7 +10,11 @@ any trained policy so that ``--source`` and ``--init-from`` take it unchanged:
 
 ``--normaliser-from`` copies a trained policy's observation normaliser, so that the only
 difference from that policy is the weights (an identity normaliser would also change the
-scale of every input).
+scale of every input). ``--log-std-from`` copies its log-std too: the control of a
+fine-tune (``--init-from``, ``init_target``), which starts the target with the source's
+std. A trained policy's std is near 0.3 against a fresh one's 1, and on the Centipedes,
+whose reward pays 1 per step alive and charges ``2/n * sum(a^2)``, a small std alone is
+worth hundreds of return; a control with std 1 would hide that.
 """
 
 from __future__ import annotations
@@ -29,12 +33,14 @@ def save_untrained(
     model_cfg: Any,
     seed: int = 0,
     normaliser_from: str | None = None,
+    log_std_from: str | None = None,
 ) -> Path:
     """Writes an untrained structured policy for ``env_id`` as ``run_dir/model.*``.
 
     Raises:
         ConfigError: ``run_dir`` already holds a policy.
-        CheckpointError: ``normaliser_from`` is missing or reads other node features.
+        CheckpointError: ``normaliser_from`` is missing or reads other node features;
+            ``log_std_from`` has another number of actions.
     """
     from turret.algos.loading import load_policy, resolve_source
     from turret.algos.policy import get_method
@@ -62,7 +68,20 @@ def save_untrained(
                 f"{normaliser_from}'s normaliser reads other node features than {env_id}'s"
             )
         policy.obs_normalizer.load_state_dict(src)
+    if log_std_from is not None:
+        trained, _ = load_policy(resolve_source(log_std_from))
+        trained = getattr(trained, "target", trained)
+        if trained.log_std.shape != policy.log_std.shape:
+            raise CheckpointError(
+                f"{log_std_from} has {trained.log_std.numel()} actions, {env_id} "
+                f"{policy.log_std.numel()}; --log-std-from needs a policy of the same robot"
+            )
+        with torch.no_grad():
+            policy.log_std.copy_(trained.log_std)
     run_dir.mkdir(parents=True, exist_ok=True)
     meta = policy_meta(spec.name, model_cfg, info, spec.obs_mode)
-    meta.update(global_step=0, untrained={"seed": seed, "normaliser_from": normaliser_from})
+    meta.update(
+        global_step=0,
+        untrained={"seed": seed, "normaliser_from": normaliser_from, "log_std_from": log_std_from},
+    )
     return save_policy(run_dir / "model", policy, meta)
