@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
@@ -50,7 +51,9 @@ def _transfer_run(
         env="Centipede-3", method="turret-transfer", total_timesteps=total, seed=3, num_envs=4,
         run_dir=run_dir, resume=resume, checkpoint_every=1, ppo=TINY_PPO,
     )  # fmt: skip
-    model = TransferConfig(sources=sources, target=target, weighting=weighting, perf_max_steps=5)
+    model = TransferConfig(
+        sources=sources, preset="paper", target=target, weighting=weighting, perf_max_steps=5
+    )
     return train(cfg, model, callback)
 
 
@@ -86,6 +89,7 @@ def test_transfer_cli_and_omega_plot(tmp_path, two_sources, capsys):
         "--ppo.num-minibatches", "2", "--model.hidden", "16", "--model.heads", "2",
         "--model.readout-heads", "2", "--model.s-emb-dim", "8", "--model.out-hidden", "12", "10",
         "--omega-distance", "relative", "--omega-temperature", "0.5", "--run-dir", str(run),
+        "--preset", "paper",
     ])  # fmt: skip
     assert (run / "model.safetensors").is_file()
     main(["omega", "--run", str(run), "--max-steps", "20"])
@@ -206,26 +210,33 @@ def test_robots_and_zoo_commands(capsys):
     assert capsys.readouterr().out.strip()
 
 
-def test_demo_trains_both_and_reports(tmp_path, two_sources):
+def test_demo_trains_both_and_reports(tmp_path):
+    pj = dataclasses.replace(SMALL, action_decoder="per_joint")
     cfg = DemoConfig(
         target="Centipede-2",
-        source=two_sources,
+        source=tuple(_save_source(tmp_path, e, pj, seed=i) for i, e in [(1, "Centipede-2")]),
         total_timesteps=2048,
         num_envs=8,
+        jumpstart_episodes=2,
         out_dir=tmp_path / "demo",
     )
     # the demo uses the default network, so sources with other widths are refused...
     with pytest.raises(Exception, match="hidden widths"):
         run_demo(cfg)
     # ...and default-width sources work
+    wide = dataclasses.replace(pj, **_DEFAULT_WIDTHS)
     big = tuple(
-        _save_source(tmp_path, env, cfg=dataclasses.replace(SMALL, **_DEFAULT_WIDTHS), seed=4 + i)
+        _save_source(tmp_path, env, cfg=wide, seed=4 + i)
         for i, env in enumerate(["Centipede-2", "Hopper"])
     )
     summary, png, changed = run_demo(dataclasses.replace(cfg, source=big))
-    assert set(summary) == {"TURRET transfer", "TURRET from scratch"}
+    assert set(summary) == {"TURRET transfer (finetune)", "TURRET from scratch"}
     assert all(t["runs"] == 1 and t["steps"] == 2048 for t in summary.values())
     assert png.read_bytes()[:4] == b"\x89PNG" and changed == []
+    for run in ("turret-transfer", "turret"):  # the jumpstart is the measured one
+        jump = json.loads((cfg.out_dir / run / "jumpstart.json").read_text())
+        label = "TURRET from scratch" if run == "turret" else "TURRET transfer (finetune)"
+        assert summary[label]["jumpstart_mean"] == pytest.approx(jump["mean"])
     # Rerunning skips the finished runs; after a source is retrained in place, the rerun
     # still reports the run made with the saved copy, and names the changed source.
     again = run_demo(dataclasses.replace(cfg, source=big))
@@ -233,7 +244,7 @@ def test_demo_trains_both_and_reports(tmp_path, two_sources):
     retrained = Path(big[1]).with_name("retrained")
     retrained.mkdir()
     shutil.copytree(
-        _save_source(retrained, "Hopper", dataclasses.replace(SMALL, **_DEFAULT_WIDTHS), seed=9),
+        _save_source(retrained, "Hopper", wide, seed=9),
         big[1],
         dirs_exist_ok=True,
     )

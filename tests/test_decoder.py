@@ -112,7 +112,7 @@ def test_transfer_mixes_a_per_joint_head_joint_by_joint(tmp_path):
     )
     torch.manual_seed(0)
     policy: TransferPolicy = make_transfer_policy(
-        _info("Centipede-5"), TransferConfig(sources=sources, target=SMALL)
+        _info("Centipede-5"), TransferConfig(sources=sources, preset="paper", target=SMALL)
     )
     policy.set_training_progress(0.2)
     p = float(policy.p)
@@ -154,7 +154,8 @@ def test_per_joint_and_global_heads_cannot_be_mixed(tmp_path):
     )
     with pytest.raises(CheckpointError, match="action decoder 'per_joint' != target's 'global'"):
         make_transfer_policy(
-            _info("Centipede-5"), TransferConfig(sources=(src,), target=global_target)
+            _info("Centipede-5"),
+            TransferConfig(sources=(src,), preset="paper", target=global_target),
         )
 
 
@@ -180,7 +181,7 @@ def test_mix_output_mixes_the_action_means_joint_by_joint(tmp_path):
     policies = {}
     for mix in (False, True):
         torch.manual_seed(0)
-        cfg = TransferConfig(sources=sources, target=SMALL, mix_output=mix)
+        cfg = TransferConfig(sources=sources, preset="paper", target=SMALL, mix_output=mix)
         policies[mix] = make_transfer_policy(_info("Centipede-5"), cfg)
         policies[mix].set_training_progress(0.2)
     p = float(policies[True].p)
@@ -207,7 +208,8 @@ def test_mix_output_with_the_global_decoder_needs_equal_action_counts(tmp_path):
     glob = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12,))
     own = _source(tmp_path, "Centipede-4", glob, 1)
     policy = make_transfer_policy(
-        _info("Centipede-4"), TransferConfig(sources=(own,), target=glob, mix_output=True)
+        _info("Centipede-4"),
+        TransferConfig(sources=(own,), preset="paper", target=glob, mix_output=True),
     )  # self-transfer: same actions, so the output layer can mix
     policy.set_training_progress(0.0)  # p = 0: the means are the source's own
     obs = torch.randn(3, *_info("Centipede-4").obs_shape)
@@ -215,7 +217,8 @@ def test_mix_output_with_the_global_decoder_needs_equal_action_counts(tmp_path):
     other = _source(tmp_path, "Centipede-6", glob, 2)
     with pytest.raises(ConfigError, match="needs sources with the target's 10 actions"):
         make_transfer_policy(
-            _info("Centipede-4"), TransferConfig(sources=(other,), target=glob, mix_output=True)
+            _info("Centipede-4"),
+            TransferConfig(sources=(other,), preset="paper", target=glob, mix_output=True),
         )
 
 

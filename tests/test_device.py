@@ -30,7 +30,11 @@ def test_cuda_without_a_gpu_is_a_clear_error_before_the_run_directory(tmp_path):
 def test_device_is_an_execution_field_and_auto_trains_like_cpu_here(tmp_path, method):
     from turret.transfer.config import TransferConfig
 
-    model = TransferConfig(sources=("Centipede-4",)) if method == "turret-transfer" else None
+    model = (
+        TransferConfig(sources=("Centipede-4",), preset="paper")
+        if method == "turret-transfer"
+        else None
+    )
     ppo = PPOConfig(steps_per_update=64, num_minibatches=2, update_epochs=2)
     common = dict(env="Centipede-4", method=method, total_timesteps=3 * 64, num_envs=2, ppo=ppo)
     for device in ("cpu", "auto"):

@@ -83,7 +83,7 @@ def test_config_round_trips_through_json(preset):
     cfg = StructuredConfig(preset=preset, num_layers=2)
     data = json.loads(json.dumps(to_dict(cfg)))
     assert from_dict(StructuredConfig, data) == cfg == StructuredConfig.from_dict(data)
-    transfer = TransferConfig(sources=("Centipede-4",), target=cfg)
+    transfer = TransferConfig(sources=("Centipede-4",), preset="paper", target=cfg)
     assert from_dict(TransferConfig, json.loads(json.dumps(to_dict(transfer)))) == transfer
 
 

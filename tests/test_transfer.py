@@ -59,6 +59,7 @@ def sources(tmp_path):
 
 def _transfer(sources, target_env="Centipede-5", **kw):
     torch.manual_seed(10)
+    kw.setdefault("preset", "paper")  # the paper's mixing, which these tests check
     cfg = TransferConfig(sources=tuple(sources), target=kw.pop("target", SMALL), **kw)
     policy = make_transfer_policy(_info(target_env), cfg)
     policy.obs_normalizer.update(torch.randn(40, *_info(target_env).obs_shape))

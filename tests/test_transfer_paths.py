@@ -102,7 +102,8 @@ def test_a_transfer_with_every_option_saves_loads_and_resumes_exactly(tmp_path):
     )
     src = _save_source(tmp_path, "Centipede-4", cfg=net, seed=1)
     cfg = TransferConfig(
-        sources=(src,), lateral="additive", adapters=True, learn_p=True, p_ramp_fraction=1.0,
+        sources=(src,), preset="paper", lateral="additive", adapters=True, learn_p=True,
+        p_ramp_fraction=1.0,
         target=net,
     )  # fmt: skip
     run = lambda d, **kw: _tiny_turret(d, method="turret-transfer", **kw)  # noqa: E731

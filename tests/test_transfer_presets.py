@@ -24,8 +24,8 @@ def test_presets_fill_only_the_fields_left_unset():
     for name, values in TRANSFER_PRESETS.items():
         cfg = TransferConfig(sources=("x",), preset=name)
         assert {k: getattr(cfg, k) for k in values} == values
-        flipped = TransferConfig(sources=("x",), preset=name, mix_output=not values["mix_output"])
-        assert flipped.mix_output is not values["mix_output"]
+        flipped = TransferConfig(sources=("x",), preset=name, init_target=not values["init_target"])
+        assert flipped.init_target is not values["init_target"]
         assert flipped.p_ramp_fraction == values["p_ramp_fraction"]
     paper = TRANSFER_PRESETS["paper"]
     assert paper["p_start"] == 0.0 and paper["lateral"] == "convex"
@@ -87,3 +87,37 @@ def test_a_run_with_init_target_writes_init_from_json_and_an_explicit_init_from_
     train(dataclasses.replace(run, init_from=c4), cfg)
     report = json.loads((tmp_path / "explicit" / "init_from.json").read_text())
     assert report["source"] == c4
+
+
+def test_the_default_preset_is_fine_tuning_from_the_nearest_source(tmp_path):
+    """``finetune``: the target starts as the nearest source and p = 1 from the start, so
+    the policy is the target alone (the sources are never run) and it equals a network
+    fine-tuned from that source with ``--init-from``."""
+    from turret.nn.structured import make_turret_policy
+
+    assert TransferConfig(sources=("x",)).preset == "finetune"
+    c4, c6 = (_save_source(tmp_path, f"Centipede-{n}", PJ, seed=n) for n in (4, 6))
+    cfg = TransferConfig(sources=(c4, c6), target=PJ)
+    assert cfg.p_start == 1.0 and cfg.init_target and not cfg.mix_output
+    policy = make_transfer_policy(_info("Centipede-8"), cfg)
+    policy.set_training_progress(0.0)
+    assert policy.independent
+    fine_tuned = make_turret_policy(_info("Centipede-8"), PJ)
+    fine_tuned.initialise_from(load_source(c6)[0])
+    reference = fine_tuned.state_dict()
+    assert all(torch.equal(v, reference[k]) for k, v in policy.target.state_dict().items())
+    obs = torch.randn(5, *_info("Centipede-8").obs_shape)
+    for source in policy.sources:  # a source that ran would raise here
+        source.actor = source.critic = None
+    with torch.no_grad():
+        mine, theirs = policy.distribution(obs), fine_tuned.distribution(obs)
+    torch.testing.assert_close(mine.mean, theirs.mean, rtol=0, atol=0)
+    torch.testing.assert_close(mine.stddev, theirs.stddev, rtol=0, atol=0)
+
+
+def test_mixing_options_without_mixing_are_refused():
+    for kw in ({"mix_output": True}, {"weighting": "performance"}, {"omega_temperature": 0.5}):
+        with pytest.raises(ConfigError, match=r"only act\(s\) while p < 1.*--preset paper"):
+            TransferConfig(sources=("x",), **kw)
+        assert TransferConfig(sources=("x",), preset="paper", **kw).p_start == 0.0
+        assert TransferConfig(sources=("x",), p_start=0.2, **kw).init_target  # finetune + mix

@@ -17,7 +17,7 @@ from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
 from turret.nn.structured import StructuredConfig
 from turret.nn.swat import SWATConfig
 from turret.persist.config import PPOConfig, RunConfig
-from turret.transfer.config import DEFAULT_TRANSFER_PRESET
+from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferPreset
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,8 +137,8 @@ class TransferCommand:
     """Continue the run in --run-dir from its last checkpoint."""
     init_from: str | None = None
     """Start the target network from this trained policy's weights wherever they fit (a run directory or zoo name; e.g. one of the sources)."""
-    preset: str = DEFAULT_TRANSFER_PRESET
-    """Transfer preset: paper (the paper's formula exactly) or default (the transfer study's best measured configuration; docs/transfer.md says what differs and why). The options below override it."""
+    preset: TransferPreset = DEFAULT_TRANSFER_PRESET
+    """Transfer preset. finetune (default): the target network starts as the source nearest in size (all its weights, per joint with per-joint sources, and its std) and trains with PPO; no lateral mixing. Measured on Centipede-{6,4} -> Centipede-8 (docs/transfer_study.md) it is the only configuration that beats learning from scratch; the paper's mixing did not, and mixing after a fine-tune start collapsed. paper: the paper's formula exactly (lateral mixing of hidden layers, p from 0 to 1 over half of training, omega = softmax(1/d^2)). The options below override the preset."""
     weighting: Literal["distance", "performance"] = "distance"
     """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
     p_start: float | None = None
@@ -167,10 +167,34 @@ class TransferCommand:
     """PPO hyperparameters."""
 
 
+def _target_decoder_from_sources(cfg: TransferCommand) -> TransferCommand:
+    """With sources that all have the per-joint decoder, the target gets it too.
+
+    Lateral connections and a complete ``init_target`` copy need the sources' decoder, and
+    the command's default network has the global one, so ``turret transfer --source
+    Centipede-4-pj ...`` would otherwise stop with a mismatch.
+    """
+    import json
+
+    from turret.algos.loading import resolve_source
+
+    decoders = set()
+    for source in cfg.source:
+        meta = json.loads((resolve_source(source) / "model.json").read_text())
+        model = meta.get("model_config") or {}
+        decoders.add((model.get("target") or model).get("action_decoder", "global"))
+    if decoders == {"per_joint"} and cfg.model.action_decoder != "per_joint":
+        print("the sources have per-joint action decoders; so has the target network")
+        model = dataclasses.replace(cfg.model, action_decoder="per_joint")
+        return dataclasses.replace(cfg, model=model)
+    return cfg
+
+
 def transfer_command(cfg: TransferCommand) -> None:
     """Train a target robot with TURRET's adaptive transfer from frozen source policies."""
     from turret.transfer.config import TransferConfig
 
+    cfg = _target_decoder_from_sources(cfg)
     model = TransferConfig(
         sources=cfg.source, preset=cfg.preset, weighting=cfg.weighting, p_start=cfg.p_start,
         p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,

@@ -1,9 +1,10 @@
 """``turret demo``: TURRET transfer against learning from scratch, at one small budget.
 
-Trains the target robot twice with the same seed and budget: with adaptive transfer from
-the shipped zoo sources (method ``turret-transfer``) and from scratch (method ``turret``),
-then plots both learning curves and reports jumpstart, area under the curve and final
-return. Rerunning resumes (or skips) the runs already in ``out_dir``; if a source has
+Trains the target robot twice with the same seed, budget and network (the default one
+with the per-joint action decoder): with transfer from the shipped per-joint zoo sources
+(method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
+``turret``), then plots both learning curves and reports jumpstart (the initial policy on
+whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning resumes (or skips) the runs already in ``out_dir``; if a source has
 been retrained since the transfer run started, the run keeps the source weights it saved
 and ``DemoResult.changed_sources`` names the source (the CLI says how to rerun).
 """
@@ -21,7 +22,7 @@ from turret.analysis.metrics import summarize
 from turret.analysis.plots import plot_learning_curves
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import RunConfig
-from turret.transfer.config import TransferConfig
+from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,8 +31,15 @@ class DemoConfig:
 
     target: str = "Centipede-8"
     """Target robot."""
-    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ("Centipede-4", "Centipede-6")
-    """Source policies (zoo names or run directories); repeat the flag for several."""
+    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (
+        "Centipede-6-pj",
+        "Centipede-4-pj",
+    )
+    """Source policies (zoo names or run directories with the per-joint decoder); repeat the flag for several."""
+    preset: TransferPreset = DEFAULT_TRANSFER_PRESET
+    """Transfer preset of the transfer run (see `turret transfer --help`)."""
+    jumpstart_episodes: int = 8
+    """Episodes of each run's initial policy measured before training (its jumpstart)."""
     total_timesteps: int = 20_480
     """Environment steps of each of the two runs."""
     seed: int = 1
@@ -44,16 +52,18 @@ class DemoConfig:
 
 def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
     """``{label: (run config, model config)}`` of the demo's two runs."""
-    net = StructuredConfig()
+    net = StructuredConfig(action_decoder="per_joint")
     common = {
         "env": cfg.target,
         "total_timesteps": cfg.total_timesteps,
         "seed": cfg.seed,
         "num_envs": cfg.num_envs,
+        "jumpstart_episodes": cfg.jumpstart_episodes,
     }
+    transfer = TransferConfig(sources=cfg.source, preset=cfg.preset, target=net)
     runs = {}
     for label, method, model in (
-        ("TURRET transfer", "turret-transfer", TransferConfig(sources=cfg.source, target=net)),
+        (f"TURRET transfer ({cfg.preset})", "turret-transfer", transfer),
         ("TURRET from scratch", "turret", net),
     ):
         run_dir = cfg.out_dir / method

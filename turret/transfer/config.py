@@ -27,8 +27,23 @@ TRANSFER_PRESETS: dict[str, dict[str, object]] = {
         "learn_p": False,
         "init_target": False,
     },
+    # Measured best (docs/transfer_study.md): start the target as the source nearest in
+    # size and train it; no lateral mixing (p = 1 from the start, the sources are not run).
+    "finetune": {
+        "p_start": 1.0,
+        "p_ramp_fraction": 0.5,
+        "omega_temperature": 1.0,
+        "omega_distance": "absolute",
+        "mix_output": False,
+        "lateral": "convex",
+        "adapters": False,
+        "learn_p": False,
+        "init_target": True,
+    },
 }
-DEFAULT_TRANSFER_PRESET = "paper"
+#: Names of ``TransferConfig.preset``.
+TransferPreset = Literal["finetune", "paper"]
+DEFAULT_TRANSFER_PRESET: TransferPreset = "finetune"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,8 +57,8 @@ class TransferConfig:
     sources: tuple[str, ...] = ()
     """Source policies: run directories of ``turret train --method turret`` or zoo names
     (``turret zoo``). Any number >= 1, of any robots."""
-    preset: str = DEFAULT_TRANSFER_PRESET
-    """Transfer preset: paper (the paper's formula exactly) or the project's default; explicit options override it (docs/transfer.md)."""
+    preset: TransferPreset = DEFAULT_TRANSFER_PRESET
+    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the source nearest in size and trains, no mixing) or paper (the paper's formula exactly); explicit options override it (docs/transfer.md)."""
     weighting: Literal["distance", "performance"] = "distance"
     """``distance``: TURRET's per-state omega from embedding distances. ``performance``:
     the "w/o distance" ablation, omega from each source's mean return on the target."""
@@ -119,6 +134,32 @@ class TransferConfig:
             raise ConfigError(f"p_ramp_fraction must be in [0, 1], got {self.p_ramp_fraction}")
         if self.eps <= 0 or self.perf_episodes < 1 or self.perf_max_steps < 1:
             raise ConfigError("eps, perf_episodes and perf_max_steps must be positive")
+        self._check_mixing_options_act()
+
+    def _check_mixing_options_act(self) -> None:
+        """Options of the lateral mixing do nothing at p = 1 from the start (``finetune``):
+        a run asking for them must say where p starts."""
+        if self.p_start < 1.0:
+            return
+        asked = [
+            flag
+            for flag, on in (
+                ("--mix-output", self.mix_output),
+                ("--lateral additive", self.lateral == "additive"),
+                ("--adapters", self.adapters),
+                ("--learn-p", self.learn_p),
+                ("--weighting performance", self.weighting == "performance"),
+                ("--omega-distance relative", self.omega_distance == "relative"),
+                ("--omega-temperature", self.omega_temperature != 1.0),
+            )
+            if on
+        ]
+        if asked:
+            raise ConfigError(
+                f"{', '.join(asked)} only act(s) while p < 1, and p starts at 1 "
+                f"(preset {self.preset!r}: no lateral mixing); add --preset paper or a "
+                "--p-start below 1"
+            )
 
     @classmethod
     def legacy_defaults(cls) -> dict:
