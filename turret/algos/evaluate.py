@@ -28,9 +28,8 @@ def evaluate(
         deterministic: Act with the distribution's mean instead of sampling.
         env_kwargs: Env constructor arguments (as in training; see ``RunConfig.env_kwargs``).
     """
-    return evaluate_episodes(policy, env_id, obs_mode, episodes, seed, deterministic, env_kwargs)[
-        "return"
-    ]
+    out = evaluate_episodes(policy, env_id, obs_mode, episodes, seed, deterministic, env_kwargs)
+    return out["return"]
 
 
 def evaluate_episodes(

@@ -8,8 +8,9 @@ and its from-scratch reference.
 Per task and label, over seeds (rliable, Agarwal et al. 2021):
 
 * jumpstart (the initial policy's mean return over whole episodes where the run measured
-  it, ``--jumpstart-episodes``; else the mean return over the first 5% of steps), AUC (mean return over training),
-  final return (last 10%): interquartile mean (IQM) with a stratified-bootstrap 95% CI;
+  it, ``--jumpstart-episodes``; else the mean return over the first 5% of steps), AUC
+  (mean return over training), final return (last 10%): interquartile mean (IQM) with a
+  stratified-bootstrap 95% CI;
 * time to threshold: median steps until the run's return (a 5-update moving average)
   first reaches the threshold, by default the from-scratch reference's mean final return;
 * transfer ratio: ``(AUC - AUC_scratch) / |AUC_scratch|`` of the IQMs (Taylor & Stone's
@@ -258,9 +259,9 @@ def write_report(
         f"Made by `turret report {root}` from {len(runs)} runs. IQM over seeds with "
         f"stratified-bootstrap 95% CIs (rliable, {REPS} replications). Jumpstart: the "
         "initial policy's mean return over whole episodes (`jumpstart.json`) where a run "
-        "measured it, else the mean return over the first 5% of steps; AUC: mean return over training; final: last "
-        "10%. Time to threshold: median steps until a run's 5-update moving average "
-        "reaches the threshold. Transfer ratio: (AUC - AUC scratch) / |AUC scratch|"
+        "measured it, else the mean return over the first 5% of steps; AUC: mean return "
+        "over training; final: last 10%. Time to threshold: median steps until a run's "
+        "5-update moving average reaches the threshold. Transfer ratio: (AUC - AUC scratch) / |AUC scratch|"
         + (f", scratch = `{scratch}`." if scratch else " (no scratch reference)."),
         "",
         f"![learning curves]({curves_png.name})",
