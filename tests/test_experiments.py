@@ -96,6 +96,9 @@ def test_methods_and_seeds_select_a_part_of_the_grid_and_unknown_ones_are_named(
         select(runs, ("mlp",), ())
     with pytest.raises(ConfigError, match=r"--seeds: \[7\] not in .* 1, 2"):
         select(runs, (), (7,))
+    assert select(runs, (), (), ("Hopper",)) == runs
+    with pytest.raises(ConfigError, match=r"--tasks: \['Ant'\] not in .* Hopper"):
+        select(runs, (), (), ("Ant",))
 
 
 def test_transfer_methods_get_the_tasks_sources():

@@ -30,6 +30,8 @@ class ExperimentConfig:
     """Runs trained at a time (default: one per CPU core; with --ray-address: as many as the cluster schedules)."""
     device: Literal["cpu", "cuda", "auto"] | None = None
     """Where every run's networks train (see `turret train --help`); default: the spec's (cpu)."""
+    tasks: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """Run only this target robot of the spec (repeat the flag for several; default: all)."""
     methods: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """Run only this method label of the spec (repeat the flag for several; default: all): a part of a grid now, the rest later into the same --out."""
     seeds: Annotated[tuple[int, ...], tyro.conf.UseAppendAction] = ()
@@ -38,8 +40,11 @@ class ExperimentConfig:
     """List the planned runs and their state (new, partial, finished) without training."""
 
 
-def select(runs: list, methods: tuple[str, ...], seeds: tuple[int, ...]) -> list:
-    """The planned runs of the given method labels and seeds (all where a tuple is empty).
+def select(
+    runs: list, methods: tuple[str, ...], seeds: tuple[int, ...], tasks: tuple[str, ...] = ()
+) -> list:
+    """The planned runs of the given method labels, seeds and target robots (all where a
+    tuple is empty).
 
     Raises:
         ConfigError: a label or seed the plan does not have (the message lists them).
@@ -47,6 +52,7 @@ def select(runs: list, methods: tuple[str, ...], seeds: tuple[int, ...]) -> list
     for flag, asked, known in (
         ("--methods", methods, list(dict.fromkeys(r.label for r in runs))),
         ("--seeds", seeds, sorted({r.seed for r in runs})),
+        ("--tasks", tasks, list(dict.fromkeys(r.task for r in runs))),
     ):
         unknown = [a for a in asked if a not in known]
         if unknown:
@@ -55,7 +61,11 @@ def select(runs: list, methods: tuple[str, ...], seeds: tuple[int, ...]) -> list
                 f"{', '.join(map(str, known))}"
             )
     return [
-        r for r in runs if (not methods or r.label in methods) and (not seeds or r.seed in seeds)
+        r
+        for r in runs
+        if (not methods or r.label in methods)
+        and (not seeds or r.seed in seeds)
+        and (not tasks or r.task in tasks)
     ]
 
 
@@ -68,7 +78,7 @@ def experiment_command(cfg: ExperimentConfig) -> None:
 
     spec = load_spec(cfg.name)
     out = cfg.out or Path("runs/experiments") / spec.name / cfg.scale
-    runs = select(plan(spec, cfg.scale, out, cfg.device), cfg.methods, cfg.seeds)
+    runs = select(plan(spec, cfg.scale, out, cfg.device), cfg.methods, cfg.seeds, cfg.tasks)
     if cfg.device is not None:
         from turret.algos.ppo import resolve_device
 

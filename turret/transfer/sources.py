@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import logging
+
 from turret.algos.loading import resolve_source
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.errors import CheckpointError, ConfigError
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
+
+log = logging.getLogger(__name__)
 
 
 def load_source(source: str) -> tuple[TurretPolicy, dict]:
@@ -78,6 +82,11 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
     if cfg.init_target:
         i = nearest_source(sources, target.log_std.numel())
         policy.init_report = {"source": cfg.sources[i], **target.initialise_from(sources[i])}
+        log.info(
+            "the target starts as %s (%d actions, the target %d): %d tensors copied, %d fresh",
+            cfg.sources[i], sources[i].log_std.numel(), target.log_std.numel(),
+            len(policy.init_report["copied"]), len(policy.init_report["fresh"]),
+        )  # fmt: skip
     return policy
 
 
