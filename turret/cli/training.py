@@ -261,10 +261,10 @@ def demo_command(cfg: DemoConfig) -> None:
         for bar in bars.values():
             bar.close()
     print(f"\n{cfg.target}, {cfg.total_timesteps:,} steps, seed {cfg.seed}")
-    print(f"{'method':<22} {'jumpstart':>10} {'AUC (mean return)':>18} {'final return':>13}")
+    print(f"{'method':<28} {'jumpstart':>10} {'AUC (mean return)':>18} {'final return':>13}")
     for label, t in summary.items():
         print(
-            f"{label:<22} {t['jumpstart_mean']:>10.1f} {t['auc_mean']:>18.1f} "
+            f"{label:<28} {t['jumpstart_mean']:>10.1f} {t['auc_mean']:>18.1f} "
             f"{t['final_mean']:>13.1f}"
         )
     print(f"learning curves: {png}")

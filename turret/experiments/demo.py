@@ -111,7 +111,7 @@ def run_demo(
     png = plot_learning_curves(
         groups,
         cfg.out_dir / "demo_curve.png",
-        title=f"{cfg.target}: transfer from {names} vs scratch (seed {cfg.seed})",
+        title=f"{cfg.target} from {names} vs scratch (seed {cfg.seed})",
     )
     summary = {label: summarize(dirs, cfg.total_timesteps) for label, dirs in groups.items()}
     return DemoResult(summary, png, changed)
