@@ -2,9 +2,10 @@
 
 Run from the repository root: ``.venv/bin/python results/transfer_study/terms.py``.
 Writes ``results/transfer_study/terms.csv`` and prints a Markdown table: for the sources
-(zero-shot, their own weights on the target) and for every finished run's final policy,
-the mean over 8 episodes (seed 12345, deterministic and sampled) of the return, the
-episode length and each reward term of the env (forward, survive, ctrl, contact).
+(zero-shot, their own weights on the target) and for the final policy of every finished run of ``ARMS``,
+the mean over 4 episodes (seed 12345; the sources with the mean action and sampled, the
+runs with the mean action) of the return, the episode length and each reward term of the
+env (forward, survive, ctrl, contact).
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from turret.algos.loading import load_policy, resolve_source
 TARGET = "Centipede-8"
 GRID = Path("results/experiments/transfer-study/local/Centipede-8")
 OUT = Path("results/transfer_study/terms.csv")
-EPISODES, SEED = 8, 12345
+EPISODES, SEED = 4, 12345
+#: The arms whose final policies are evaluated (the others' returns already say enough).
+ARMS = ("scratch", "scratch-std", "noise-init", "init")
 
 
 def policies() -> list[tuple[str, str, Path]]:
@@ -31,7 +34,9 @@ def policies() -> list[tuple[str, str, Path]]:
         ("zero-shot", name, resolve_source(name))
         for name in ("Centipede-6-pj", "Centipede-4-pj", "results/controls/noise_Centipede-6-pj")
     ]
-    for run in sorted(GRID.glob("*__s*")):
+    for run in sorted(
+        p for p in GRID.glob("*__s*") if p.is_dir() and p.name.split("__")[0] in ARMS
+    ):
         meta = (
             json.loads((run / "model.json").read_text()) if (run / "model.json").is_file() else {}
         )
@@ -48,7 +53,7 @@ def main() -> None:
         policy, meta = load_policy(path)
         if meta["env"]["env_id"] != TARGET:
             policy = policy.for_morphology(morphology)  # zero-shot: the source's own weights
-        for deterministic in (True, False):
+        for deterministic in (True, False) if group == "zero-shot" else (True,):
             out = evaluate_episodes(
                 policy, TARGET, meta["env"]["obs_mode"], EPISODES, SEED, deterministic
             )
