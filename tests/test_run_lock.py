@@ -80,3 +80,20 @@ def test_the_lock_of_a_killed_process_is_stale(tmp_path):
     assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
     lock.release()
     assert not (tmp_path / ".lock").exists()
+
+
+def test_a_grid_worker_waits_for_a_run_whose_holder_is_finishing(tmp_path):
+    import threading
+    import time
+
+    from turret.experiments.runner import wait_for_lock
+    from turret.persist.run_dir import RunLock
+
+    assert wait_for_lock(tmp_path, timeout=0.0)  # nobody holds it
+    lock = RunLock(tmp_path).acquire()
+    start = time.monotonic()
+    assert not wait_for_lock(tmp_path, timeout=0.3, poll=0.05)  # still held: gives up
+    assert time.monotonic() - start >= 0.3
+    threading.Timer(0.4, lock.release).start()  # the holder finishes its checkpoint
+    assert wait_for_lock(tmp_path, timeout=10.0, poll=0.05)
+    assert RunLock.holder(tmp_path) is None

@@ -23,6 +23,7 @@ import json
 import logging
 import multiprocessing
 import os
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -32,7 +33,7 @@ from turret.errors import CheckpointError, ConfigError
 from turret.experiments.spec import ExperimentSpec, PlannedRun
 from turret.persist.checkpoint import atomic_write_json
 from turret.persist.provenance import code_version
-from turret.persist.run_dir import check_same_config
+from turret.persist.run_dir import RunLock, check_same_config
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,24 @@ def steps_done(run: PlannedRun) -> int:
         return 0
 
 
+#: How long a worker waits for a run directory that another live process still holds: a
+#: grid restarted right after a stop finds the stopped worker still writing its checkpoint.
+LOCK_WAIT_S = 120.0
+
+
+def wait_for_lock(run_dir: str | Path, timeout: float = LOCK_WAIT_S, poll: float = 1.0) -> bool:
+    """Waits until no live process holds ``run_dir``'s lock; True if free within ``timeout``
+    (training then takes the lock; still held, it fails with the holder's name)."""
+    deadline = time.monotonic() + timeout
+    holder = RunLock.holder(run_dir)
+    if holder is not None:
+        log.info("%s is held by %s; waiting up to %.0f s", run_dir, holder, timeout)
+    while holder is not None and time.monotonic() < deadline:
+        time.sleep(poll)
+        holder = RunLock.holder(run_dir)
+    return holder is None
+
+
 def execute(run: PlannedRun) -> dict[str, Any]:
     """Trains one planned run to its end (resuming or skipping as its directory says).
 
@@ -109,6 +128,7 @@ def execute(run: PlannedRun) -> dict[str, Any]:
     """
     from turret.algos.ppo import train
 
+    wait_for_lock(run.run.resolved_run_dir)  # its state is read once its holder is done
     state = run_state(run)
     if state == "finished":
         return {"key": run.key, "status": "skipped"}
