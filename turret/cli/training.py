@@ -138,7 +138,7 @@ class TransferCommand:
     init_from: str | None = None
     """Start the target network from this trained policy's weights wherever they fit (a run directory or zoo name; e.g. one of the sources)."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
-    """Transfer preset. finetune (default): the target network starts as the source nearest in size (all its weights, per joint with per-joint sources, and its std) and trains with PPO; no lateral mixing. Measured on Centipede-{6,4} -> Centipede-8 (docs/transfer_study.md) it is the only configuration that beats learning from scratch; the paper's mixing did not, and mixing after a fine-tune start collapsed. paper: the paper's formula exactly (lateral mixing of hidden layers, p from 0 to 1 over half of training, omega = softmax(1/d^2)). The options below override the preset."""
+    """Transfer preset. finetune (default): the target network starts as the source nearest in size (all its weights, per joint with per-joint sources, and its std) and trains with PPO; no lateral mixing. Measured on Centipede-{6,4} -> Centipede-8 (docs/transfer_study.md, 3 seeds) it beats learning from scratch by far, and its policies walk where a trained std alone only teaches standing; the paper's mixing did not beat scratch, and mixing after a fine-tune start collapsed. paper: the paper's formula exactly (lateral mixing of hidden layers, p from 0 to 1 over half of training, omega = softmax(1/d^2)). The options below override the preset."""
     weighting: Literal["distance", "performance"] = "distance"
     """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
     p_start: float | None = None
