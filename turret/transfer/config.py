@@ -15,31 +15,22 @@ OMEGA_DISTANCES = ("absolute", "relative")
 #: ``paper`` is the formula of the paper (SPEC §4) exactly as the project had it before
 #: presets; the default is the transfer study's best measured configuration
 #: (docs/transfer_study.md).
+_PAPER: dict[str, object] = {
+    "p_start": 0.0,
+    "p_ramp_fraction": 0.5,
+    "omega_temperature": 1.0,
+    "omega_distance": "absolute",
+    "mix_output": False,
+    "lateral": "convex",
+    "adapters": False,
+    "learn_p": False,
+    "init_target": False,
+}
 TRANSFER_PRESETS: dict[str, dict[str, object]] = {
-    "paper": {
-        "p_start": 0.0,
-        "p_ramp_fraction": 0.5,
-        "omega_temperature": 1.0,
-        "omega_distance": "absolute",
-        "mix_output": False,
-        "lateral": "convex",
-        "adapters": False,
-        "learn_p": False,
-        "init_target": False,
-    },
+    "paper": _PAPER,
     # Measured best (docs/transfer_study.md): start the target as the source nearest in
     # size and train it; no lateral mixing (p = 1 from the start, the sources are not run).
-    "finetune": {
-        "p_start": 1.0,
-        "p_ramp_fraction": 0.5,
-        "omega_temperature": 1.0,
-        "omega_distance": "absolute",
-        "mix_output": False,
-        "lateral": "convex",
-        "adapters": False,
-        "learn_p": False,
-        "init_target": True,
-    },
+    "finetune": {**_PAPER, "p_start": 1.0, "init_target": True},
 }
 #: Names of ``TransferConfig.preset``.
 TransferPreset = Literal["finetune", "paper"]
