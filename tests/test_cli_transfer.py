@@ -263,3 +263,20 @@ def test_a_transfer_run_can_be_a_source(tmp_path, two_sources):
     policy, meta = load_source(str(run))
     assert meta["method"] == "turret-transfer" and type(policy).__name__ == "TurretPolicy"
     assert policy.morphology.name == "Centipede-3"
+
+
+def test_transfer_cli_gives_the_target_its_per_joint_sources_decoder(tmp_path, capsys):
+    pj = dataclasses.replace(SMALL, action_decoder="per_joint")
+    src = _save_source(tmp_path, "Centipede-2", pj, seed=1)
+    run = tmp_path / "run"
+    main([
+        "transfer", "--env", "Centipede-3", "--source", src, "--total-timesteps", "64",
+        "--num-envs", "4", "--ppo.steps-per-update", "64", "--ppo.num-minibatches", "2",
+        "--model.preset", "paper", "--model.hidden", "16", "--model.heads", "2",
+        "--model.readout-heads", "2", "--model.s-emb-dim", "8", "--model.out-hidden", "12", "10",
+        "--run-dir", str(run),
+    ])  # fmt: skip
+    assert "so has the target network" in capsys.readouterr().out
+    model = json.loads((run / "config.json").read_text())["model"]
+    assert model["preset"] == "finetune" and model["target"]["action_decoder"] == "per_joint"
+    assert json.loads((run / "init_from.json").read_text())["fresh"] == []  # a complete start
