@@ -78,7 +78,8 @@ def experiment_command(cfg: ExperimentConfig) -> None:
 
     spec = load_spec(cfg.name)
     out = cfg.out or Path("runs/experiments") / spec.name / cfg.scale
-    runs = select(plan(spec, cfg.scale, out, cfg.device), cfg.methods, cfg.seeds, cfg.tasks)
+    planned = plan(spec, cfg.scale, out, cfg.device)
+    runs = select(planned, cfg.methods, cfg.seeds, cfg.tasks)
     if cfg.device is not None:
         from turret.algos.ppo import resolve_device
 
@@ -94,7 +95,7 @@ def experiment_command(cfg: ExperimentConfig) -> None:
         for r in runs:
             print(f"  {states[r.key]:<8} {r.key}  ({r.run.method}, {r.total_steps:,} steps)")
         return
-    write_manifest(spec, cfg.scale, out, runs)
+    write_manifest(spec, cfg.scale, out, planned)  # the whole grid, also when a part runs
     bar = None
 
     def progress(g) -> None:
