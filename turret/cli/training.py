@@ -174,15 +174,14 @@ def _target_decoder_from_sources(cfg: TransferCommand) -> TransferCommand:
     the command's default network has the global one, so ``turret transfer --source
     Centipede-4-pj ...`` would otherwise stop with a mismatch.
     """
-    import json
-
     from turret.algos.loading import resolve_source
+    from turret.experiments.zoo import network_decoder
+    from turret.persist.checkpoint import read_checkpoint_meta
 
-    decoders = set()
-    for source in cfg.source:
-        meta = json.loads((resolve_source(source) / "model.json").read_text())
-        model = meta.get("model_config") or {}
-        decoders.add((model.get("target") or model).get("action_decoder", "global"))
+    decoders = {
+        network_decoder(read_checkpoint_meta(resolve_source(source) / "model"))
+        for source in cfg.source
+    }
     if decoders == {"per_joint"} and cfg.model.action_decoder != "per_joint":
         print("the sources have per-joint action decoders; so has the target network")
         model = dataclasses.replace(cfg.model, action_decoder="per_joint")

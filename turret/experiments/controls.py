@@ -59,9 +59,13 @@ def save_untrained(
         envs.close()
     torch.manual_seed(seed)
     policy = spec.factory(info, model_cfg)
+
+    def trained_policy(source: str):  # a transfer run stands for its target network
+        trained, _ = load_policy(resolve_source(source))
+        return getattr(trained, "target", trained)
+
     if normaliser_from is not None:
-        trained, _ = load_policy(resolve_source(normaliser_from))
-        trained = getattr(trained, "target", trained)
+        trained = trained_policy(normaliser_from)
         src, dst = trained.obs_normalizer.state_dict(), policy.obs_normalizer.state_dict()
         if any(src[k].shape != v.shape for k, v in dst.items()):
             raise CheckpointError(
@@ -69,8 +73,7 @@ def save_untrained(
             )
         policy.obs_normalizer.load_state_dict(src)
     if log_std_from is not None:
-        trained, _ = load_policy(resolve_source(log_std_from))
-        trained = getattr(trained, "target", trained)
+        trained = trained_policy(log_std_from)
         if trained.log_std.shape != policy.log_std.shape:
             raise CheckpointError(
                 f"{log_std_from} has {trained.log_std.numel()} actions, {env_id} "

@@ -4,9 +4,10 @@ Trains the target robot twice with the same seed, budget and network (the defaul
 with the per-joint action decoder): with transfer from the shipped per-joint zoo sources
 (method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
 ``turret``), then plots both learning curves and reports jumpstart (the initial policy on
-whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning resumes (or skips) the runs already in ``out_dir``; if a source has
-been retrained since the transfer run started, the run keeps the source weights it saved
-and ``DemoResult.changed_sources`` names the source (the CLI says how to rerun).
+whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning
+resumes (or skips) the runs already in ``out_dir``; if a source has been retrained since
+the transfer run started, the run keeps the source weights it saved and
+``DemoResult.changed_sources`` names the source (the CLI says how to rerun).
 """
 
 from __future__ import annotations

@@ -37,17 +37,29 @@ def list_zoo() -> list[dict[str, Any]]:
     ]
 
 
+def network_config(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """The saved structured-network config of a policy's ``model.json`` (a transfer run's
+    target network), or None for a policy that is not a structured one."""
+    if meta.get("method") not in ("turret", "turret-transfer"):
+        return None
+    model = meta.get("model_config") or {}
+    return (model.get("target") or {}) if meta["method"] == "turret-transfer" else model
+
+
 def network_preset(meta: dict[str, Any]) -> str | None:
     """The structured-network preset a policy was trained with (None: not a structured one).
 
     A checkpoint written before presets existed has no ``preset`` key and was ``paper``.
     """
-    model = meta.get("model_config") or {}
-    if meta.get("method") == "turret-transfer":
-        model = model.get("target") or {}
-    if meta.get("method") not in ("turret", "turret-transfer"):
-        return None
-    return model.get("preset", "paper")
+    model = network_config(meta)
+    return None if model is None else model.get("preset", "paper")
+
+
+def network_decoder(meta: dict[str, Any]) -> str | None:
+    """The action decoder a structured policy was trained with (None: not a structured
+    one); a checkpoint written before the per-joint decoder existed has the global one."""
+    model = network_config(meta)
+    return None if model is None else model.get("action_decoder", "global")
 
 
 def export_run(run_dir: str | Path, name: str) -> Path:
@@ -78,7 +90,7 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     steps, returns = read_curve(dest)
     run = config.get("run", config)
     preset = network_preset(meta)
-    decoder = (meta.get("model_config") or {}).get("action_decoder")
+    decoder = network_decoder(meta)
     model_flags = (f" --model.preset {preset}" if preset else "") + (
         f" --model.action-decoder {decoder}" if decoder and decoder != "global" else ""
     )
