@@ -8,7 +8,8 @@ Centipede-12) it measures, in one process and one after the other:
    (SPEC §5 otherwise). Variants: SB3's MLP PPO on the flat observation (the reference),
    the project's MLP ``ppo``, the structured network's presets ``paper`` and ``lean``
    (the default), each option of ``lean`` alone on top of ``paper``, ``lean`` with fewer
-   GAT layers, and ``lean`` with the PPO-side trade-offs (5 epochs; minibatch 256);
+   GAT layers, ``lean`` with the PPO-side trade-offs (5 epochs; minibatch 256), and the
+   baselines NerveNet, Snowflake, SWAT and CAT (taught by two untrained MLP teachers);
    ``--transfer`` adds ``turret-transfer`` from the zoo's Centipede-4 and -6. The
    table gives env steps/s over the whole run (env construction included, as for SB3),
    rollout and PPO-epoch seconds per update, and the ratio to SB3.
@@ -83,7 +84,29 @@ VARIANTS: dict[str, tuple[str, Any, PPOConfig]] = {
         None,
         PPOConfig(clip_coef=0.1, num_minibatches=8),
     ),
+    "swat": ("swat", None, PPOConfig()),
+    # CAT's cost does not depend on its teachers' weights: untrained MLP teachers
+    "cat (2 MLP teachers)": ("cat", lambda tmp: _cat_model(tmp), PPOConfig()),
 }
+
+
+def _cat_model(tmp: Path):
+    """CAT taught by untrained MLP ``ppo`` policies of Centipede-4 and -6 saved in ``tmp``."""
+    from turret.algos.mlp_policy import MLPConfig, make_mlp_policy
+    from turret.algos.policy import EnvInfo
+    from turret.persist.checkpoint import policy_meta, save_policy
+    from turret.transfer.cat import CATConfig
+
+    sources = []
+    for env_id in TRANSFER_SOURCES:
+        env = turret.make(env_id, obs_mode="flat")
+        info = EnvInfo(env_id, env.observation_space.shape, env.action_space.shape[0], None)
+        env.close()
+        (tmp / env_id).mkdir(parents=True)
+        policy = make_mlp_policy(info, MLPConfig())
+        save_policy(tmp / env_id / "model", policy, policy_meta("ppo", MLPConfig(), info, "flat"))
+        sources.append(str(tmp / env_id))
+    return CATConfig(sources=tuple(sources))
 
 
 #: The shipped sources ``--transfer`` uses, as in ``turret demo``.
@@ -103,6 +126,8 @@ TRANSFER_VARIANTS = {
 def measure(env: str, method: str, model, ppo: PPOConfig, updates: int):
     """``(steps/s, rollout seconds per update, optimise seconds per update)``."""
     with tempfile.TemporaryDirectory() as tmp:
+        if callable(model):  # built on the spot (CAT's teachers)
+            model = model(Path(tmp) / "sources")
         cfg = RunConfig(
             env=env, method=method, total_timesteps=ppo.steps_per_update * updates, seed=0,
             num_envs=NUM_ENVS, run_dir=Path(tmp) / "run", checkpoint_every=10_000,

@@ -7,6 +7,7 @@ import typing
 
 import docstring_parser
 import pytest
+import tyro
 
 from turret.cli import COMMANDS, main
 
@@ -15,7 +16,9 @@ def _field_docstrings(cls: type) -> dict[str, str]:
     """Field docstrings of ``cls`` and of the dataclasses nested in it, by dotted name."""
     docs = {p.arg_name: p.description for p in docstring_parser.parse_from_object(cls).params}
     out = {}
-    for name, hint in typing.get_type_hints(cls).items():
+    for name, hint in typing.get_type_hints(cls, include_extras=True).items():
+        if typing.get_origin(hint) is typing.Annotated and tyro.conf.Suppress in hint.__metadata__:
+            continue  # not an option (e.g. CATConfig.sources, which --source fills)
         if name in docs:
             out[name] = docs[name]
         for tp in (hint, *typing.get_args(hint)):

@@ -97,7 +97,8 @@ def test_eval_takes_a_zoo_name_and_matches_the_evaluation_by_path(capsys):
     "flags, message",
     [
         (["--env", "Hoper"], "unknown env id 'Hoper'"),
-        (["--method", "mlp"], "unknown method 'mlp'; known methods: nervenet, ppo, snowflake"),
+        (["--method", "mlp"], "unknown method 'mlp'; known methods: cat, nervenet, ppo, snowflake"),
+        (["--method", "cat"], "method 'cat' transfers from trained sources: run `turret transfer"),
         (["--total-timesteps", "0"], "--total-timesteps must be positive"),
         (["--total-timesteps", "-5"], "--total-timesteps must be positive"),
         (["--num-envs", "3"], "multiple of --num-envs"),

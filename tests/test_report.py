@@ -18,6 +18,7 @@ from turret.analysis.report import (
     time_to_threshold,
     write_report,
 )
+from turret.errors import ConfigError
 from turret.persist.run_dir import RunLock
 
 
@@ -118,3 +119,28 @@ def test_lock_holder_names_a_live_holder_only(tmp_path):
     lock.release()
     (tmp_path / ".lock").write_text('{"pid": 1}')  # left by a killed process: stale
     assert RunLock.holder(tmp_path) is None
+
+
+def test_included_runs_at_a_common_budget(tmp_path):
+    """A stage's short runs against another grid's longer reference, cut at the stage's
+    budget: the reference's statistics are those of its first 500 steps."""
+    stage, reference = tmp_path / "stage", tmp_path / "reference"
+    for seed in (1, 2):
+        _fake_run(stage, "C", "init", seed, [50.0] * 5)  # 500 steps
+        _fake_run(reference, "C", "scratch", seed, np.arange(10.0))  # 1000 steps: 0..9
+    text = write_report(stage, include=(reference,), budget=500, scratch="scratch").read_text()
+    # scratch cut at 500 steps: 0..4, AUC 2, final 4 (the last 10%: step 500); threshold 4
+    assert "| scratch | 2 (2) | 500 | 0.0 [0.0, 0.0] | 2.0 [2.0, 2.0] | 4.0 [4.0, 4.0] |" in text
+    assert "| init | 2 (2) | 500 | 50.0 [50.0, 50.0] | 50.0 [50.0, 50.0] |" in text
+    assert "+24.00 |" in text  # (50 - 2) / 2
+    assert f"--include {reference} --budget 500 --scratch scratch" in text
+    full = write_report(stage, include=(reference,), scratch="scratch").read_text()
+    assert "| scratch | 2 (2) | 1,000 | 0.0 [0.0, 0.0] | 4.5 [4.5, 4.5] | 9.0 [9.0, 9.0] |" in full
+    assert write_report(stage, include=(stage,)).read_text().count("| init | 2 (2) |") == 1
+    _fake_run(reference, "C", "init", 1, [0.0] * 5)  # the same label and seed elsewhere
+    with pytest.raises(ConfigError, match="C init seed 1 is both"):
+        write_report(stage, include=(reference,))
+    with pytest.raises(ConfigError, match="no run has that label"):
+        write_report(stage, scratch="nope")
+    with pytest.raises(ConfigError, match="positive number of steps"):
+        write_report(stage, budget=0)

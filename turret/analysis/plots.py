@@ -75,17 +75,22 @@ def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: 
 
 
 def plot_task_curves(
-    tasks: Mapping[str, Mapping[str, Sequence[str | Path]]], out: str | Path, points: int = 200
+    tasks: Mapping[str, Mapping[str, Sequence[str | Path]]],
+    out: str | Path,
+    points: int = 200,
+    until_step: float | None = None,
 ) -> Path:
     """The paper's Fig. 3 layout: one panel per task, one line per method (mean over its
-    runs, shaded +- std), against env steps. ``tasks``: ``{task: {label: [run_dir]}}``."""
+    runs, shaded +- std), against env steps, each curve cut at ``until_step`` (all of it
+    when None). ``tasks``: ``{task: {label: [run_dir]}}``."""
     n = len(tasks)
     fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.8), dpi=120, squeeze=False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     labels = list(dict.fromkeys(lb for groups in tasks.values() for lb in groups))
     for ax, (task, groups) in zip(axes[0], tasks.items(), strict=True):
         for label, dirs in groups.items():
-            curves = [c for c in (read_curve(d) for d in dirs) if len(c[0])]
+            cut = (truncate(*read_curve(d), until_step) for d in dirs)
+            curves = [c for c in cut if len(c[0])]
             if not curves:
                 continue
             grid = np.linspace(min(s[0] for s, _ in curves), max(s[-1] for s, _ in curves), points)

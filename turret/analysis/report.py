@@ -20,6 +20,11 @@ With several tasks, an aggregate IQM of the final return, min-max normalised per
 over all its runs, is bootstrapped over runs within tasks. Runs still training (their
 directory's lock is held) or stopped before their budget are listed and marked; they
 enter the statistics with the steps they have.
+
+``--include DIR`` adds the runs of other directories (a reference that a stage did not
+train again, e.g. another grid's from-scratch runs), and ``--budget STEPS`` cuts every
+curve at that many steps (``metrics.truncate``), so that runs trained for different
+budgets are compared at the same one.
 """
 
 from __future__ import annotations
@@ -34,7 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from turret.analysis.metrics import area_under_curve, final_return, read_curve, run_jumpstart
+from turret.analysis.metrics import (
+    area_under_curve,
+    final_return,
+    read_curve,
+    run_jumpstart,
+    truncate,
+)
 
 REPS = 2000
 """Bootstrap replications of every interval."""
@@ -129,12 +140,13 @@ def time_to_threshold(
 
 
 def task_table(
-    runs: list[RunInfo], scratch: str | None, threshold: float | None
+    runs: list[RunInfo], scratch: str | None, threshold: float | None, budget: float | None = None
 ) -> tuple[list[dict[str, Any]], float | None]:
-    """One row of statistics per label of one task; returns ``(rows, threshold used)``."""
+    """One row of statistics per label of one task, every curve cut at ``budget`` steps
+    (all of it when None); returns ``(rows, threshold used)``."""
     labels = list(dict.fromkeys(r.label for r in runs))
     paths = {lb: [r.path for r in runs if r.label == lb] for lb in labels}
-    curves = {lb: [read_curve(p) for p in ps] for lb, ps in paths.items()}
+    curves = {lb: [truncate(*read_curve(p), budget) for p in ps] for lb, ps in paths.items()}
     per_run = {
         lb: {
             "jumpstart": np.array(
@@ -155,7 +167,7 @@ def task_table(
             "runs": len(mine),
             "finished": sum(r.status == "finished" for r in mine),
             "running": sum(r.status == "running" for r in mine),
-            "steps": min(r.steps for r in mine),
+            "steps": min(min(r.steps, budget or r.steps) for r in mine),
         }
         for metric, vals in per_run[lb].items():
             row[metric] = iqm_ci(vals)
@@ -201,34 +213,65 @@ def _steps(x: float) -> str:
 
 
 def write_report(
-    root: str | Path, out: str | Path | None = None, thresholds: Mapping[str, float] | None = None
+    root: str | Path,
+    out: str | Path | None = None,
+    thresholds: Mapping[str, float] | None = None,
+    include: tuple[str | Path, ...] = (),
+    budget: float | None = None,
+    scratch: str | None = None,
 ) -> Path:
     """Writes ``OUT/report.md`` (default ``ROOT/report/``) with curves and interval plots.
 
+    Args:
+        root: The grid (its ``experiment.json`` orders the methods and names scratch).
+        out: Output directory.
+        thresholds: ``{task: return}`` for the time to threshold.
+        include: More directories whose runs join the report (after the grid's methods).
+        budget: Cut every curve at this many env steps.
+        scratch: The from-scratch label (default: the grid's).
+
     Raises:
-        ConfigError: no run below ``root``.
+        ConfigError: no run below ``root``, a run found twice, or a bad budget.
     """
     from turret.analysis.plots import plot_intervals, plot_task_curves
     from turret.errors import ConfigError
 
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
+    if budget is not None and budget <= 0:
+        raise ConfigError(f"--budget must be a positive number of steps, got {budget}")
     runs = discover(root)
     if not runs:
         raise ConfigError(f"no run directories (config.json + metrics.csv) below {root}")
+    for extra in include:
+        found = discover(extra)
+        if not found:
+            raise ConfigError(f"--include {extra}: no run directories below it")
+        runs += found
+    runs = list({r.path.resolve(): r for r in runs}.values())  # a directory included twice
+    seen: dict[tuple[str, str, int], Path] = {}
+    for r in runs:
+        other = seen.setdefault((r.task, r.label, r.seed), r.path)
+        if other != r.path:
+            raise ConfigError(
+                f"{r.task} {r.label} seed {r.seed} is both {other} and {r.path}; include "
+                "each run once (rename one run directory's label to keep both)"
+            )
     manifest_path = root / "experiment.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     order = manifest.get("methods", [])
     rank = {lb: i for i, lb in enumerate(order)}
     runs.sort(key=lambda r: (rank.get(r.label, len(rank)), r.label, r.seed))
-    scratch = manifest.get("scratch")
+    scratch = scratch or manifest.get("scratch")
+    if scratch is not None and not any(r.label == scratch for r in runs):
+        raise ConfigError(f"--scratch {scratch!r}: no run has that label")
     tasks = list(dict.fromkeys(manifest.get("tasks", {}))) + sorted({r.task for r in runs})
     tasks = [t for t in dict.fromkeys(tasks) if any(r.task == t for r in runs)]
     by_task = {t: [r for r in runs if r.task == t] for t in tasks}
     thresholds = dict(thresholds or {})
     tables, used = {}, {}
     for t, rs in by_task.items():
-        tables[t], used[t] = task_table(rs, scratch, thresholds.get(t))
+        tables[t], used[t] = task_table(rs, scratch, thresholds.get(t), budget)
 
     out.mkdir(parents=True, exist_ok=True)
     curves_png = plot_task_curves(
@@ -240,6 +283,7 @@ def write_report(
             for t, rs in by_task.items()
         },
         out / "curves.png",
+        until_step=budget,
     )
     intervals_png = plot_intervals(
         {
@@ -255,8 +299,16 @@ def write_report(
     ]
     if manifest.get("about"):
         lines += [manifest["about"], ""]
+    command = " ".join(
+        [f"turret report {root}", *(f"--include {d}" for d in include)]
+        + ([f"--budget {budget:.0f}"] if budget is not None else [])
+        + ([f"--scratch {scratch}"] if scratch and scratch != manifest.get("scratch") else [])
+        + [f"--threshold {t}={v:g}" for t, v in thresholds.items()]
+    )
     lines += [
-        f"Made by `turret report {root}` from {len(runs)} runs. IQM over seeds with "
+        f"Made by `{command}` from {len(runs)} runs"
+        + (f", every curve cut at {budget:,.0f} steps" if budget is not None else "")
+        + ". IQM over seeds with "
         f"stratified-bootstrap 95% CIs (rliable, {REPS} replications). Jumpstart: the "
         "initial policy's mean return over whole episodes (`jumpstart.json`) where a run "
         "measured it, else the mean return over the first 5% of steps; AUC: mean return "

@@ -140,6 +140,12 @@ class ReportConfig:
     """Where report.md and its figures go (default: DIR/report)."""
     threshold: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """TASK=RETURN: the return whose time to reach is reported for TASK (default: the from-scratch method's mean final return); repeatable."""
+    include: Annotated[tuple[Path, ...], tyro.conf.UseAppendAction] = ()
+    """Another directory whose runs join the report, e.g. another grid's from-scratch runs on the same robot; repeatable."""
+    budget: int | None = None
+    """Cut every learning curve at this many env steps, so runs trained for different budgets are compared at the same one (default: each run's whole curve)."""
+    scratch: str | None = None
+    """Label of the from-scratch reference for the transfer ratio and the default threshold (default: the grid's)."""
 
 
 def report_command(cfg: ReportConfig) -> None:
@@ -155,6 +161,6 @@ def report_command(cfg: ReportConfig) -> None:
             sep = ""
         if not sep:
             raise ConfigError(f"--threshold wants TASK=RETURN, e.g. Centipede-12=500, got {item!r}")
-    path = write_report(cfg.dir, cfg.out, thresholds)
+    path = write_report(cfg.dir, cfg.out, thresholds, cfg.include, cfg.budget, cfg.scratch)
     print(path.read_text())
     print(f"wrote {path}")

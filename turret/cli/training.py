@@ -17,6 +17,7 @@ from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
 from turret.nn.structured import StructuredConfig
 from turret.nn.swat import SWATConfig
 from turret.persist.config import PPOConfig, RunConfig
+from turret.transfer.cat import CATConfig
 from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferPreset
 
 
@@ -39,6 +40,11 @@ def _model_config(method: str, cmd: TrainCommand) -> Any:
     from turret.algos.policy import get_method
 
     spec = get_method(method)
+    if method in ("turret-transfer", "cat"):
+        raise ConfigError(
+            f"method {method!r} transfers from trained sources: run `turret transfer --method "
+            f"{method} --env TARGET --source SOURCE ...` (`turret transfer --help`)"
+        )
     options = {
         "--model.*": cmd.model, "--nervenet.*": cmd.nervenet, "--snowflake.*": cmd.snowflake,
         "--swat.*": cmd.swat,
@@ -121,10 +127,12 @@ class TransferCommand:
 
     env: str
     """Target env id (any robot, see `turret robots`)."""
+    method: Literal["turret-transfer", "cat"] = "turret-transfer"
+    """turret-transfer (default): TURRET's transfer from structured sources (`turret train --method turret`, the options below). cat: the CAT baseline, an MLP student taught by MLP `ppo` sources through learned state/action correspondences (the --cat.* options; docs/baselines.md)."""
     env_kwargs: str = ""
     """Target env constructor arguments as a JSON object (see `turret train --help`)."""
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """A source policy: run directory of `turret train --method turret` or a zoo name (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
+    """A source policy: run directory of `turret train --method turret` (with --method cat: of `turret train --method ppo`) or a zoo name (`turret zoo`). Repeat the flag for several sources (any number >= 1)."""
     total_timesteps: int = 1_000_000
     """Environment steps to train the target for."""
     seed: int = 1
@@ -165,6 +173,30 @@ class TransferCommand:
     """The target's structured network (``--propagation mean``: "w/o attention")."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
+    cat: CATConfig = dataclasses.field(default_factory=CATConfig)
+    """CAT's student, correspondences and coefficients (--method cat only)."""
+
+
+#: TransferCommand fields that configure TURRET's transfer alone (refused with --method cat).
+_TURRET_ONLY = (
+    "preset", "weighting", "p_start", "p_ramp_fraction", "omega_temperature", "omega_distance",
+    "mix_output", "lateral", "adapters", "learn_p", "init_target", "init_from", "model",
+)  # fmt: skip
+
+
+def _check_method_options(cfg: TransferCommand) -> None:
+    """Options of the method not chosen are an error, not silently ignored."""
+    default = TransferCommand(env=cfg.env)
+    if cfg.method == "cat":
+        given = [f for f in _TURRET_ONLY if getattr(cfg, f) != getattr(default, f)]
+        if given:
+            flags = ", ".join("--" + f.replace("_", "-") for f in given)
+            raise ConfigError(
+                f"{flags} configure TURRET's transfer; --method cat does not use them (its "
+                "options are --cat.*)"
+            )
+    elif cfg.cat != default.cat:
+        raise ConfigError("--cat.* options need --method cat")
 
 
 def _target_decoder_from_sources(cfg: TransferCommand) -> TransferCommand:
@@ -193,6 +225,11 @@ def transfer_command(cfg: TransferCommand) -> None:
     """Train a target robot with TURRET's adaptive transfer from frozen source policies."""
     from turret.transfer.config import TransferConfig
 
+    _check_method_options(cfg)
+    if cfg.method == "cat":
+        model: Any = dataclasses.replace(cfg.cat, sources=cfg.source)
+        _train(_transfer_run(cfg), model)
+        return
     cfg = _target_decoder_from_sources(cfg)
     model = TransferConfig(
         sources=cfg.source, preset=cfg.preset, weighting=cfg.weighting, p_start=cfg.p_start,
@@ -201,13 +238,16 @@ def transfer_command(cfg: TransferCommand) -> None:
         adapters=cfg.adapters, learn_p=cfg.learn_p, init_target=cfg.init_target,
         target=cfg.model,
     )  # fmt: skip
-    run = RunConfig(
-        env=cfg.env, env_kwargs=cfg.env_kwargs, method="turret-transfer",
+    _train(_transfer_run(cfg), model)
+
+
+def _transfer_run(cfg: TransferCommand) -> RunConfig:
+    return RunConfig(
+        env=cfg.env, env_kwargs=cfg.env_kwargs, method=cfg.method,
         total_timesteps=cfg.total_timesteps,
         seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
         init_from=cfg.init_from, jumpstart_episodes=cfg.jumpstart_episodes,
     )  # fmt: skip
-    _train(run, model)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,8 @@ def load_source(source: str) -> tuple[TurretPolicy, dict]:
         raise CheckpointError(
             f"source {source!r} is a {meta.get('method')!r} policy; transfer needs structured "
             "sources trained with `turret train --method turret` (an MLP cannot read another "
-            "robot's graph)."
+            "robot's graph); MLP `ppo` sources are the CAT baseline's: `turret transfer "
+            "--method cat`."
         )
     return policy, meta
 
