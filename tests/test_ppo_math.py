@@ -209,3 +209,13 @@ def test_gaussian_log_prob_entropy_matches_torch_normal():
     lp, ent = gaussian_log_prob_entropy(torch.zeros(1, 1), torch.zeros(1), torch.zeros(1, 1))
     assert lp.item() == pytest.approx(-0.5 * math.log(2 * math.pi))
     assert ent.item() == pytest.approx(0.5 + 0.5 * math.log(2 * math.pi))
+
+
+def test_adaptive_learning_rate_by_hand():
+    from turret.algos.ppo_math import adapt_learning_rate
+
+    assert adapt_learning_rate(3e-4, 0.05, 0.01, 3e-7, 3e-4) == pytest.approx(2e-4)  # > 2x
+    assert adapt_learning_rate(1e-4, 0.001, 0.01, 3e-7, 3e-4) == pytest.approx(1.5e-4)  # < x/2
+    assert adapt_learning_rate(1e-4, 0.015, 0.01, 3e-7, 3e-4) == 1e-4  # in between: kept
+    assert adapt_learning_rate(2.5e-4, 0.0, 0.01, 3e-7, 3e-4) == 3e-4  # capped above
+    assert adapt_learning_rate(4e-7, 9.0, 0.01, 3e-7, 3e-4) == 3e-7  # and below

@@ -320,3 +320,29 @@ def test_cli_preset_is_recorded_and_an_older_run_resumes_as_paper(tmp_path, caps
     err = capsys.readouterr().err
     assert "model.preset: 'paper' (saved) vs 'lean' (given)" in err
     assert "model.shared_representation: False (saved) vs True (given)" in err
+
+
+def test_adaptive_kl_schedule_follows_the_kl_and_resumes_exactly(tmp_path):
+    """With a KL target far below what the steps give, the rate falls by 1.5 per minibatch
+    toward its floor; far above, it stays at --ppo.learning-rate (never annealed); a killed
+    run resumes with the rate where it was."""
+    import dataclasses
+
+    from turret.algos.mlp_policy import MLPConfig
+
+    tiny = _tiny_turret(tmp_path / "x").ppo
+    for target in (1e-9, 10.0):
+        ppo = dataclasses.replace(tiny, adaptive_kl=target)
+        run = lambda d, ppo=ppo, **kw: _tiny_turret(  # noqa: E731
+            d, method="ppo", ppo=ppo, **kw
+        )
+        root = tmp_path / str(target)
+        train_killed_and_resumed(root, run, MLPConfig())
+        rows = _rows(root / "killed")
+        assert rows == _rows(root / "full")
+        rates = [float(r["charts/learning_rate"]) for r in rows]
+        if target > 1:  # no step comes near a KL of 20: the configured rate throughout
+            assert rates == [3e-4] * 4
+        else:  # every step's KL is above 2e-9 but the first of an update's (about 0)
+            assert all(b < a / 1.5 for a, b in zip([3e-4, *rates], rates, strict=False))
+            assert 3e-7 <= rates[-1] < 1e-5

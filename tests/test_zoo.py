@@ -23,25 +23,33 @@ def test_zoo_has_the_demo_sources():
 
 @pytest.mark.parametrize("entry", ENTRIES, ids=[e["name"] for e in ENTRIES])
 def test_zoo_entry_loads_and_matches_its_record(entry):
+    from turret.algos.mlp_policy import MLPPolicy
+
     path = ZOO_DIR / entry["name"]
     policy, meta = load_policy(path)
-    assert isinstance(policy, TurretPolicy) and meta["method"] == "turret"
-    # the network the command names is the one saved (the first entries were trained
-    # before presets existed, i.e. with SPEC §3's network)
-    assert entry["preset"] == network_preset(meta) == policy.cfg.preset
-    decoder = policy.cfg.action_decoder
-    assert entry.get("action_decoder", "global") == decoder
-    flags = f"--model.preset {entry['preset']}" + (
-        f" --model.action-decoder {decoder}" if decoder != "global" else ""
-    )
-    assert entry["command"].endswith(flags)
+    assert meta["method"] == entry["method"]
+    if entry["method"] == "ppo":  # CAT's teachers: MLPs on the flat observation
+        assert isinstance(policy, MLPPolicy)
+        assert entry["preset"] is None and entry["action_decoder"] is None
+        assert "--model." not in entry["command"] and "--method ppo" in entry["command"]
+    else:
+        assert isinstance(policy, TurretPolicy) and meta["method"] == "turret"
+        # the network the command names is the one saved (the first entries were trained
+        # before presets existed, i.e. with SPEC §3's network)
+        assert entry["preset"] == network_preset(meta) == policy.cfg.preset
+        decoder = policy.cfg.action_decoder
+        assert entry.get("action_decoder", "global") == decoder
+        flags = f"--model.preset {entry['preset']}" + (
+            f" --model.action-decoder {decoder}" if decoder != "global" else ""
+        )
+        assert entry["command"].endswith(flags)
     assert meta["env"]["env_id"] == entry["env"] and meta["global_step"] == entry["steps"]
     with (path / "metrics.csv").open() as f:
         logged = [int(row["global_step"]) for row in csv.DictReader(f)]
     assert logged[-1] == entry["steps"]  # the curve ends where the model was saved
     steps, returns = read_curve(path)
     assert round(final_return(steps, returns), 1) == entry["final_return"]
-    env = turret.make(entry["env"])
+    env = turret.make(entry["env"], obs_mode="flat" if entry["method"] == "ppo" else "graph")
     obs, _ = env.reset(seed=0)
     with torch.no_grad():
         action = policy.distribution(torch.from_numpy(obs)[None]).mean

@@ -45,7 +45,13 @@ from turret.algos.policy import (
     evaluate_rollout,
     get_method,
 )
-from turret.algos.ppo_math import PPOLoss, compute_gae, explained_variance, ppo_loss
+from turret.algos.ppo_math import (
+    PPOLoss,
+    adapt_learning_rate,
+    compute_gae,
+    explained_variance,
+    ppo_loss,
+)
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv, make_env
 from turret.errors import CheckpointError, ConfigError, TurretError
@@ -191,14 +197,16 @@ def train(
     # numpy's BLAS (the MLP's minibatch matmuls) gets the same thread budget as torch, so
     # that its idle worker threads do not compete with env stepping or other trainings.
     blas = threadpool_limits(limits=cfg.torch_threads, user_api="blas")
+    lr = progress.get("lr", p.learning_rate)  # the adaptive schedule's, carried over
     try:
         stop.install()
         for update in range(progress["update"], cfg.num_updates):
-            lr = (
-                p.learning_rate * (1.0 - update / cfg.num_updates)
-                if p.anneal_lr
-                else p.learning_rate
-            )
+            if p.adaptive_kl is None:
+                lr = (
+                    p.learning_rate * (1.0 - update / cfg.num_updates)
+                    if p.anneal_lr
+                    else p.learning_rate
+                )
             optimizer.set_lr(lr)
             if hasattr(policy, "set_training_progress"):
                 policy.set_training_progress(update / cfg.num_updates)
@@ -270,6 +278,12 @@ def train(
                     stats.append(torch.stack(out[1:]))
                     grad_norms.append(grad_norm)
                     epoch_kl.append(out.approx_kl)
+                    if p.adaptive_kl is not None:
+                        kl = float(out.approx_kl)
+                        lr = adapt_learning_rate(
+                            lr, kl, p.adaptive_kl, p.learning_rate / 1000, p.learning_rate
+                        )
+                        optimizer.set_lr(lr)
                 if p.target_kl is not None and torch.stack(epoch_kl).mean() > p.target_kl:
                     break
 
@@ -310,6 +324,8 @@ def train(
             last = update + 1 == cfg.num_updates
             if (update + 1) % cfg.checkpoint_every == 0 or last or stop.requested:
                 done = {"update": update + 1, "global_step": global_step, "elapsed": row["time"]}
+                if p.adaptive_kl is not None:
+                    done["lr"] = lr
                 save_policy(run.model_stem, policy, {**meta, **done})
                 stem = run.checkpoint_stem(update + 1)
                 state = training_state(policy, optimizer, reward_scaler, envs, done)

@@ -236,6 +236,19 @@ def ppo_loss_grads(
     return out, d_logprob, d_value, d_entropy
 
 
+def adapt_learning_rate(
+    lr: float, kl: float, target: float, low: float, high: float, factor: float = 1.5
+) -> float:
+    """The KL-adaptive learning rate (rl_games, legged_gym) after a step whose approx. KL
+    was ``kl``: ``lr / factor`` if ``kl > 2 target``, ``lr * factor`` if ``kl < target / 2``,
+    else ``lr``; clamped to ``[low, high]``."""
+    if kl > 2.0 * target:
+        lr /= factor
+    elif kl < target / 2.0:
+        lr *= factor
+    return min(max(lr, low), high)
+
+
 def explained_variance(predictions: Tensor, targets: Tensor) -> float:
     """``1 - Var[targets - predictions] / Var[targets]``; NaN if the targets are constant."""
     var = targets.var()

@@ -122,7 +122,9 @@ def zoo_command(cfg: ZooConfig) -> None:
             f"{e['name']:<16} {e['env']:<14} {e['method']:<8} {e.get('preset') or '-':<7} "
             f"{decoder:<9} {e['steps']:>9,} {e['final_return']:>12.1f}"
         )
-    print("use one as a source: turret transfer --env TARGET --source NAME ...")
+    print(
+        "use one as a source: turret transfer --env TARGET --source NAME ... (method ppo: --method cat)"
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -51,6 +51,8 @@ class PPOConfig:
     """Standardise advantages within each minibatch."""
     target_kl: float | None = None
     """Stop an update's epochs early once approx_kl exceeds this (None: never)."""
+    adaptive_kl: float | None = None
+    """Adapt the learning rate after every minibatch to keep its approx. KL near this value (the KL-adaptive schedule of rl_games and legged_gym: divided by 1.5 when the KL exceeds twice the value, multiplied by 1.5 below half of it, kept between learning_rate / 1000 and learning_rate); replaces --ppo.anneal-lr. Meant for fine-tuning a trained policy, whose small std makes PPO's steps large (docs/transfer_study.md). None: off."""
     adam_eps: float = 1e-5
     """Adam epsilon."""
     norm_obs: bool = True
@@ -174,6 +176,8 @@ def validate(cfg: RunConfig) -> None:
     for name, value in positive.items():
         if not value > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if p.adaptive_kl is not None and not p.adaptive_kl > 0:
+        raise ConfigError(f"--ppo.adaptive-kl must be positive (or None: off), got {p.adaptive_kl}")
     if cfg.jumpstart_episodes < 0:
         raise ConfigError(
             f"--jumpstart-episodes must be >= 0 (0 = off), got {cfg.jumpstart_episodes}"
