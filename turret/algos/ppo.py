@@ -365,8 +365,8 @@ def minibatch_gradients(
 
     Autograd through ``evaluate_actions`` and ``ppo_loss``, plus the policy's own losses where
     it defines ``auxiliary_loss(obs) -> Tensor | None`` (CAT's), unless the policy
-    differentiates itself (``ppo_gradients``: the MLP baseline, tested to match autograd; numpy, so on the
-    CPU only).
+    differentiates itself (``ppo_gradients``: the MLP baseline, tested to match autograd;
+    numpy, so on the CPU only).
     """
     if hasattr(policy, "ppo_gradients") and obs.device.type == "cpu":
         return policy.ppo_gradients(obs, actions, old_logprob, advantages, returns, old_values, p)

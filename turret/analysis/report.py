@@ -262,9 +262,9 @@ def write_report(
     order = manifest.get("methods", [])
     rank = {lb: i for i, lb in enumerate(order)}
     runs.sort(key=lambda r: (rank.get(r.label, len(rank)), r.label, r.seed))
-    scratch = scratch or manifest.get("scratch")
     if scratch is not None and not any(r.label == scratch for r in runs):
         raise ConfigError(f"--scratch {scratch!r}: no run has that label")
+    scratch = scratch or manifest.get("scratch")  # a grid's may not have run yet
     tasks = list(dict.fromkeys(manifest.get("tasks", {}))) + sorted({r.task for r in runs})
     tasks = [t for t in dict.fromkeys(tasks) if any(r.task == t for r in runs)]
     by_task = {t: [r for r in runs if r.task == t] for t in tasks}

@@ -190,7 +190,9 @@ def _check_method_options(cfg: TransferCommand) -> None:
     if cfg.method == "cat":
         given = [f for f in _TURRET_ONLY if getattr(cfg, f) != getattr(default, f)]
         if given:
-            flags = ", ".join("--" + f.replace("_", "-") for f in given)
+            flags = ", ".join(
+                "--" + f.replace("_", "-") + (".*" if f == "model" else "") for f in given
+            )
             raise ConfigError(
                 f"{flags} configure TURRET's transfer; --method cat does not use them (its "
                 "options are --cat.*)"
@@ -222,7 +224,7 @@ def _target_decoder_from_sources(cfg: TransferCommand) -> TransferCommand:
 
 
 def transfer_command(cfg: TransferCommand) -> None:
-    """Train a target robot with TURRET's adaptive transfer from frozen source policies."""
+    """Train a target robot from frozen source policies (TURRET's transfer, or CAT's)."""
     from turret.transfer.config import TransferConfig
 
     _check_method_options(cfg)
