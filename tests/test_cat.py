@@ -299,3 +299,14 @@ def test_cli_trains_cat_and_refuses_the_other_methods_options(tmp_path, capsys):
             ["transfer", "--env", "Centipede-6", "--source", src, "--run-dir", str(tmp_path / "x")]
         )
     assert "turret transfer --method cat" in capsys.readouterr().err.replace("\n", " ")
+
+
+def test_auxiliary_loss_without_a_preceding_forward_is_the_same(teachers):
+    policy = _cat(teachers, eval_steps=2)
+    policy.set_training_progress(0.7)
+    obs = torch.randn(8, _flat_info("Centipede-8").obs_shape[0])
+    A = _flat_info("Centipede-8").action_dim
+    policy.evaluate_actions(obs, torch.zeros(8, A))
+    after_forward = policy.auxiliary_loss(obs)
+    policy.distribution(torch.randn(3, obs.shape[1]))  # the cache now holds other samples
+    assert torch.equal(policy.auxiliary_loss(obs), after_forward)

@@ -102,6 +102,11 @@ def _teacher_pre_activations(net: nn.Sequential, e: Tensor) -> tuple[list[Tensor
     return zs, layers[-1](h)
 
 
+def _hidden_widths(net: nn.Sequential) -> list[int]:
+    """Widths of the hidden layers of an MLP ``Linear, act, ..., Linear``."""
+    return [m.out_features for m in list(net)[:-1:2]]
+
+
 class _LateralMLP(nn.Module):
     """One student network (actor mean or value) with CAT's lateral connections.
 
@@ -111,7 +116,7 @@ class _LateralMLP(nn.Module):
     def __init__(self, net: nn.Sequential, teacher_widths: list[list[int]], cfg: CATConfig):
         super().__init__()
         self.net = net  # the plain MLP (method ppo's layers and initialisation)
-        widths = [m.out_features for m in list(net)[:-1:2]]
+        widths = _hidden_widths(net)
         self.U = nn.ModuleList()
         for j, width in enumerate(widths):
             row = nn.ModuleList()
@@ -173,19 +178,16 @@ class CATPolicy(nn.Module):
         self.psi = nn.ModuleList(coder(d, D) for d in t_in)
         self.act_encoder = nn.ModuleList(coder(a, A) for a in t_act)
 
-        def widths(net: nn.Sequential) -> list[int]:
-            return [m.out_features for m in list(net)[:-1:2]]
-
         actor = mlp(D, s.hidden_sizes, A, s.activation, 0.01)
         critic = mlp(D, s.hidden_sizes, 1, s.activation, 1.0)
-        self.actor = _LateralMLP(actor, [widths(t.actor_mean) for t in teachers], cfg)
-        self.critic = _LateralMLP(critic, [widths(t.critic) for t in teachers], cfg)
+        self.actor = _LateralMLP(actor, [_hidden_widths(t.actor_mean) for t in teachers], cfg)
+        self.critic = _LateralMLP(critic, [_hidden_widths(t.critic) for t in teachers], cfg)
         self.log_std = nn.Parameter(torch.full((A,), float(s.init_log_std)))
         self.register_buffer("progress", torch.tensor(0.0, dtype=torch.float64))  # exact fractions
         self.register_buffer("teacher_returns", torch.zeros(len(teachers)))
         self.register_buffer("w_target", torch.softmax(self.actor.w_logits[0].detach(), 0))
         self._eval_env = None
-        # (obs, x, mean, es) of the last forward with gradients, for auxiliary_loss
+        # (obs, x, mean, es) of the last forward, for auxiliary_loss
         self._cache: tuple[Tensor, Tensor, Tensor, list[Tensor]] | None = None
 
     # ------------------------------------------------------------------ schedule
@@ -245,8 +247,7 @@ class CATPolicy(nn.Module):
         es, za, zc = self._teachers(x, critic) if self.teachers_active else (None, None, None)
         mean = self.actor(x, za)
         value = self.critic(x, zc).squeeze(-1) if critic else None
-        if torch.is_grad_enabled():
-            self._cache = (obs, x, mean, es)  # for auxiliary_loss on the same minibatch
+        self._cache = (obs, x, mean, es)  # for auxiliary_loss on the same minibatch
         return mean, value
 
     def distribution(self, obs: Tensor) -> Normal:
@@ -272,12 +273,9 @@ class CATPolicy(nn.Module):
         teachers are dropped). Reuses the forward pass ``evaluate_actions`` just made."""
         if not self.teachers_active:
             return None
-        if self._cache is not None and self._cache[0] is obs:
-            _, x, mean, es = self._cache
-        else:
-            x = self.obs_normalizer(obs).flatten(1)
-            mean = self._heads(obs, critic=False)[0]
-            es = [phi(x) for phi in self.phi]
+        if self._cache is None or self._cache[0] is not obs:
+            self._heads(obs, critic=False)  # not called right after evaluate_actions(obs)
+        _, x, mean, es = self._cache
         self._cache = None
         c = self.cfg
         loss = torch.zeros((), device=x.device)
