@@ -219,3 +219,15 @@ def test_adaptive_learning_rate_by_hand():
     assert adapt_learning_rate(1e-4, 0.015, 0.01, 3e-7, 3e-4) == 1e-4  # in between: kept
     assert adapt_learning_rate(2.5e-4, 0.0, 0.01, 3e-7, 3e-4) == 3e-4  # capped above
     assert adapt_learning_rate(4e-7, 9.0, 0.01, 3e-7, 3e-4) == 3e-7  # and below
+
+
+def test_scheduled_learning_rate_by_hand():
+    from turret.algos.ppo_math import scheduled_learning_rate as rate
+
+    assert rate(3e-4, 0, 10, anneal=False) == 3e-4
+    assert rate(3e-4, 5, 10) == pytest.approx(1.5e-4)  # annealed halfway
+    # a 4-update warm-up: 1/4, 2/4, 3/4, then the schedule's rate
+    assert [rate(4e-4, u, 10, anneal=False, warmup=4) for u in range(6)] == pytest.approx(
+        [1e-4, 2e-4, 3e-4, 4e-4, 4e-4, 4e-4]
+    )
+    assert rate(4e-4, 1, 10, warmup=4) == pytest.approx(4e-4 * 0.9 * 0.5)  # both at once

@@ -346,3 +346,22 @@ def test_adaptive_kl_schedule_follows_the_kl_and_resumes_exactly(tmp_path):
         else:  # every step's KL is above 2e-9 but the first of an update's (about 0)
             assert all(b < a / 1.5 for a, b in zip([3e-4, *rates], rates, strict=False))
             assert 3e-7 <= rates[-1] < 1e-5
+
+
+def test_lr_warmup_ramps_the_logged_rate_and_refuses_adaptive_kl(tmp_path):
+    """Update k of a 4-update run with --ppo.lr-warmup 2 trains at min(1, (k+1)/2) times
+    the annealed rate; warm-up and the adaptive schedule together are refused."""
+    import dataclasses
+
+    from turret.algos.mlp_policy import MLPConfig
+    from turret.algos.ppo import train
+    from turret.errors import ConfigError
+
+    cfg = _tiny_turret(tmp_path / "w", method="ppo")
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, lr_warmup=2))
+    train(cfg, MLPConfig())
+    rates = [float(r["charts/learning_rate"]) for r in _rows(tmp_path / "w")]
+    assert rates == pytest.approx([3e-4 * 0.5, 3e-4 * 0.75, 3e-4 * 0.5, 3e-4 * 0.25])
+    bad = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, adaptive_kl=0.01))
+    with pytest.raises(ConfigError, match="two learning-rate schedules"):
+        train(dataclasses.replace(bad, run_dir=tmp_path / "b"), MLPConfig())

@@ -51,6 +51,7 @@ from turret.algos.ppo_math import (
     compute_gae,
     explained_variance,
     ppo_loss,
+    scheduled_learning_rate,
 )
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv, make_env
@@ -202,10 +203,8 @@ def train(
         stop.install()
         for update in range(progress["update"], cfg.num_updates):
             if p.adaptive_kl is None:
-                lr = (
-                    p.learning_rate * (1.0 - update / cfg.num_updates)
-                    if p.anneal_lr
-                    else p.learning_rate
+                lr = scheduled_learning_rate(
+                    p.learning_rate, update, cfg.num_updates, p.anneal_lr, p.lr_warmup
                 )
             optimizer.set_lr(lr)
             if hasattr(policy, "set_training_progress"):

@@ -236,6 +236,22 @@ def ppo_loss_grads(
     return out, d_logprob, d_value, d_entropy
 
 
+def scheduled_learning_rate(
+    lr: float, update: int, num_updates: int, anneal: bool = True, warmup: int = 0
+) -> float:
+    """PPO's learning rate for update ``update`` (0-based) of ``num_updates``.
+
+    ``lr * (1 - update / num_updates)`` with ``anneal`` (else ``lr``), times
+    ``min(1, (update + 1) / warmup)`` over the first ``warmup`` updates: a linear warm-up, so
+    that a fresh Adam, whose first steps are full-size in every coordinate, does not take
+    them at the full rate from a trained policy (fine-tuning; docs/transfer_study.md).
+    """
+    rate = lr * (1.0 - update / num_updates) if anneal else lr
+    if warmup > 0:
+        rate *= min(1.0, (update + 1) / warmup)
+    return rate
+
+
 def adapt_learning_rate(
     lr: float, kl: float, target: float, low: float, high: float, factor: float = 1.5
 ) -> float:

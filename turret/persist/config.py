@@ -29,6 +29,8 @@ class PPOConfig:
     """Adam step size at the start of training."""
     anneal_lr: bool = True
     """Anneal the learning rate linearly to 0 over training."""
+    lr_warmup: int = 0
+    """Warm the learning rate up linearly over this many first updates (update k at (k+1)/N of its rate): a fresh Adam's first steps are full-size in every coordinate, which wrecks a trained policy when fine-tuning (docs/transfer_study.md). 0: off."""
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 0.95
@@ -178,6 +180,12 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
     if p.adaptive_kl is not None and not p.adaptive_kl > 0:
         raise ConfigError(f"--ppo.adaptive-kl must be positive (or None: off), got {p.adaptive_kl}")
+    if p.lr_warmup < 0:
+        raise ConfigError(f"--ppo.lr-warmup must be >= 0 updates (0 = off), got {p.lr_warmup}")
+    if p.lr_warmup and p.adaptive_kl is not None:
+        raise ConfigError(
+            "--ppo.lr-warmup and --ppo.adaptive-kl are two learning-rate schedules; use one"
+        )
     if cfg.jumpstart_episodes < 0:
         raise ConfigError(
             f"--jumpstart-episodes must be >= 0 (0 = off), got {cfg.jumpstart_episodes}"
