@@ -242,9 +242,8 @@ def scheduled_learning_rate(
     """PPO's learning rate for update ``update`` (0-based) of ``num_updates``.
 
     ``lr * (1 - update / num_updates)`` with ``anneal`` (else ``lr``), times
-    ``min(1, (update + 1) / warmup)`` over the first ``warmup`` updates: a linear warm-up, so
-    that a fresh Adam, whose first steps are full-size in every coordinate, does not take
-    them at the full rate from a trained policy (fine-tuning; docs/transfer_study.md).
+    ``min(1, (update + 1) / warmup)`` over the first ``warmup`` updates: a linear warm-up
+    (``--ppo.lr-warmup``; measured for fine-tuning in docs/transfer_study.md).
     """
     rate = lr * (1.0 - update / num_updates) if anneal else lr
     if warmup > 0:

@@ -30,7 +30,7 @@ class PPOConfig:
     anneal_lr: bool = True
     """Anneal the learning rate linearly to 0 over training."""
     lr_warmup: int = 0
-    """Warm the learning rate up linearly over this many first updates (update k at (k+1)/N of its rate): a fresh Adam's first steps are full-size in every coordinate, which wrecks a trained policy when fine-tuning (docs/transfer_study.md). 0: off."""
+    """Warm the learning rate up linearly over this many first updates (update k at (k+1)/N of its rate). 0: off. For fine-tuning a trained policy it is not enough: on Hopper self-transfer the policy still collapsed once the rate was full (docs/transfer_study.md); --ppo.adaptive-kl keeps it."""
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 0.95
