@@ -79,3 +79,24 @@ def test_export_run_round_trip(tmp_path, monkeypatch):
     (run / "model.json").write_text(json.dumps(meta))
     record = json.loads((export_run(run, "lean") / "zoo.json").read_text())
     assert record["preset"] == "lean" and record["command"].endswith("--model.preset lean")
+
+
+def test_export_records_the_ppo_flags_that_differ_from_the_defaults(tmp_path, monkeypatch):
+    """A source trained with other PPO settings (Snowflake's clip, an adaptive rate) gets
+    them in its recorded command, so the command reproduces it."""
+    import turret.experiments.zoo as zoo
+
+    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
+    src = ZOO_DIR / ENTRIES[0]["name"]
+    run = tmp_path / "run"
+    run.mkdir()
+    for f in ("model.safetensors", "model.json", "metrics.csv"):
+        (run / f).write_bytes((src / f).read_bytes())
+    ppo = {"learning_rate": 3e-4, "clip_coef": 0.1, "adaptive_kl": 0.01, "norm_obs": False}
+    config = {"run": {"env": "X", "method": "turret", "seed": 1, "ppo": ppo}}
+    (run / "config.json").write_text(json.dumps(config))
+    record = json.loads((export_run(run, "tuned") / "zoo.json").read_text())
+    assert record["command"].endswith(
+        "--seed 1 --num-envs None --ppo.clip-coef 0.1 --ppo.adaptive-kl 0.01 "
+        "--ppo.no-norm-obs --model.preset paper"
+    )

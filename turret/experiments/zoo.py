@@ -22,6 +22,7 @@ from typing import Any
 from turret.algos.loading import ZOO_DIR, resolve_source  # noqa: F401 (re-exported)
 from turret.analysis.metrics import final_return, read_curve
 from turret.errors import CheckpointError
+from turret.persist.config import PPOConfig, field_defaults
 
 _FILES = ("model.safetensors", "model.json", "metrics.csv")
 
@@ -35,6 +36,23 @@ def list_zoo() -> list[dict[str, Any]]:
         for d in sorted(ZOO_DIR.iterdir())
         if (d / "zoo.json").is_file()
     ]
+
+
+def ppo_flags(ppo: dict[str, Any]) -> str:
+    """The ``--ppo.*`` flags of a saved run's PPO settings that differ from today's defaults
+    (PPOConfig's field order), each with a leading space; a key the config lacks is its
+    default."""
+    flags = ""
+    for name, default in field_defaults(PPOConfig).items():
+        value = ppo.get(name, default)
+        if value == default:
+            continue
+        flag = "--ppo." + name.replace("_", "-")
+        if isinstance(value, bool):
+            flags += " " + (flag if value else "--ppo.no-" + name.replace("_", "-"))
+        else:
+            flags += f" {flag} {value}"
+    return flags
 
 
 def network_config(meta: dict[str, Any]) -> dict[str, Any] | None:
@@ -94,6 +112,7 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     model_flags = (f" --model.preset {preset}" if preset else "") + (
         f" --model.action-decoder {decoder}" if decoder and decoder != "global" else ""
     )
+    model_flags = ppo_flags(run.get("ppo") or {}) + model_flags
     entry = {
         "name": name,
         "env": meta["env"]["env_id"],
