@@ -56,16 +56,22 @@ def test_zoo_entry_loads_and_matches_its_record(entry):
     assert action.shape == (1, env.action_space.shape[0]) and torch.isfinite(action).all()
 
 
-def test_export_run_round_trip(tmp_path, monkeypatch):
-    import turret.experiments.zoo as zoo
-
-    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
+def _run_of_first_entry(tmp_path, run_config):
+    """A run directory holding the first zoo entry's files and ``{"run": run_config}``."""
     src = ZOO_DIR / ENTRIES[0]["name"]
     run = tmp_path / "run"
     run.mkdir()
     for f in ("model.safetensors", "model.json", "metrics.csv"):
         (run / f).write_bytes((src / f).read_bytes())
-    (run / "config.json").write_text(json.dumps({"run": {"env": "X", "method": "turret"}}))
+    (run / "config.json").write_text(json.dumps({"run": run_config}))
+    return run
+
+
+def test_export_run_round_trip(tmp_path, monkeypatch):
+    import turret.experiments.zoo as zoo
+
+    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
+    run = _run_of_first_entry(tmp_path, {"env": "X", "method": "turret"})
     dest = export_run(run, "copy")
     record = json.loads((dest / "zoo.json").read_text())
     assert (
@@ -87,14 +93,8 @@ def test_export_records_the_ppo_flags_that_differ_from_the_defaults(tmp_path, mo
     import turret.experiments.zoo as zoo
 
     monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
-    src = ZOO_DIR / ENTRIES[0]["name"]
-    run = tmp_path / "run"
-    run.mkdir()
-    for f in ("model.safetensors", "model.json", "metrics.csv"):
-        (run / f).write_bytes((src / f).read_bytes())
     ppo = {"learning_rate": 3e-4, "clip_coef": 0.1, "adaptive_kl": 0.01, "norm_obs": False}
-    config = {"run": {"env": "X", "method": "turret", "seed": 1, "ppo": ppo}}
-    (run / "config.json").write_text(json.dumps(config))
+    run = _run_of_first_entry(tmp_path, {"env": "X", "method": "turret", "seed": 1, "ppo": ppo})
     record = json.loads((export_run(run, "tuned") / "zoo.json").read_text())
     assert record["command"].endswith(
         "--seed 1 --num-envs None --ppo.clip-coef 0.1 --ppo.adaptive-kl 0.01 "

@@ -47,11 +47,11 @@ def ppo_flags(ppo: dict[str, Any]) -> str:
         value = ppo.get(name, default)
         if value == default:
             continue
-        flag = "--ppo." + name.replace("_", "-")
-        if isinstance(value, bool):
-            flags += " " + (flag if value else "--ppo.no-" + name.replace("_", "-"))
+        dashed = name.replace("_", "-")
+        if isinstance(value, bool):  # tyro's pair: --ppo.norm-obs / --ppo.no-norm-obs
+            flags += f" --ppo.{'' if value else 'no-'}{dashed}"
         else:
-            flags += f" {flag} {value}"
+            flags += f" --ppo.{dashed} {value}"
     return flags
 
 
@@ -109,10 +109,8 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     run = config.get("run", config)
     preset = network_preset(meta)
     decoder = network_decoder(meta)
-    model_flags = (f" --model.preset {preset}" if preset else "") + (
-        f" --model.action-decoder {decoder}" if decoder and decoder != "global" else ""
-    )
-    model_flags = ppo_flags(run.get("ppo") or {}) + model_flags
+    flags = ppo_flags(run.get("ppo") or {}) + (f" --model.preset {preset}" if preset else "")
+    flags += f" --model.action-decoder {decoder}" if decoder and decoder != "global" else ""
     entry = {
         "name": name,
         "env": meta["env"]["env_id"],
@@ -125,7 +123,7 @@ def export_run(run_dir: str | Path, name: str) -> Path:
         "command": (
             f"turret train --env {run.get('env')} --method {run.get('method')} "
             f"--total-timesteps {run.get('total_timesteps')} --seed {run.get('seed')} "
-            f"--num-envs {run.get('num_envs')}{model_flags}"
+            f"--num-envs {run.get('num_envs')}{flags}"
         ),
         "code_version": meta.get("code_version"),
     }
