@@ -206,6 +206,48 @@ def test_a_killed_grid_restarted_matches_an_uninterrupted_one(tmp_path):
     assert _grid_metrics(killed) == _grid_metrics(clean)
 
 
+def _spawned_workers(parent: int) -> list[int]:
+    """PIDs of the pool's spawned worker processes among ``parent``'s children (Linux)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (OSError, IndexError, ValueError):
+            continue  # a process that ended meanwhile
+        if ppid == parent and b"spawn_main" in cmdline:
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads /proc (Linux)")
+def test_a_worker_stopped_alone_starts_nothing_in_its_place(tmp_path):
+    spec_path = _spec(tmp_path, steps=30 * 64)
+    out = tmp_path / "grid"
+    cmd = [sys.executable, "-m", "turret.cli", "experiment", str(spec_path), "--out", str(out)]
+    cmd += ["--workers", "1"]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    first = out / "Hopper" / "ppo__s1" / "metrics.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if first.is_file() and len(first.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    workers = _spawned_workers(proc.pid)
+    assert proc.poll() is None and len(workers) == 1, "no single worker to stop"
+    os.kill(workers[0], signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    assert "stopped: Hopper/ppo__s1" in stderr and "not started after the stop: 1 runs" in stderr
+    assert "0/2 runs finished" in stdout
+    assert not (out / "Hopper" / "ppo__s2").exists()  # its place was not refilled
+    runs = plan(load_spec(spec_path), "smoke", out)
+    assert [run_state(r) for r in runs] == ["partial", "new"]
+    assert {r["status"] for r in run_grid(runs, workers=1)} == {"finished"}
+
+
 def test_the_cli_lists_the_plan_and_its_states(tmp_path, capsys):
     from turret.cli import main
 

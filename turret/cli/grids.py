@@ -120,12 +120,16 @@ def experiment_command(cfg: ExperimentConfig) -> None:
             bar.close()
     failed = [r for r in results if r["status"] == "failed"]
     stopped = [r for r in results if r["status"] == "stopped"]
+    waiting = [r for r in results if r["status"] == "not started"]
     for r in failed:
         print(f"failed: {r['key']}: {r['error']}", file=sys.stderr)
-    print(
-        f"{len(results) - len(failed) - len(stopped)}/{len(runs)} runs finished; report: turret report {out}"
-    )
-    if failed or stopped:
+    for r in stopped:
+        print(f"stopped: {r['key']} (its checkpoint is kept)", file=sys.stderr)
+    if waiting:
+        print(f"not started after the stop: {len(waiting)} runs", file=sys.stderr)
+    unfinished = len(failed) + len(stopped) + len(waiting)
+    print(f"{len(results) - unfinished}/{len(runs)} runs finished; report: turret report {out}")
+    if unfinished:
         print("rerun the same command to retry or continue the others", file=sys.stderr)
         sys.exit(1)
 

@@ -188,7 +188,9 @@ def run_grid(
     """Trains every run that is not finished; returns one result dict per run.
 
     A run that fails (bad source, non-finite loss, ...) is reported with
-    ``status="failed"`` and its ``error``; the others go on.
+    ``status="failed"`` and its ``error``; the others go on. A run stopped by a signal of
+    its own (``status="stopped"``, its checkpoint written) starts nothing in its place: the
+    runs in progress finish and the rest are reported ``"not started"``.
 
     Args:
         runs: The plan.
@@ -204,14 +206,23 @@ def run_grid(
     """
     states = {r.key: run_state(r) for r in runs}  # every mismatch before any run starts
     results = [{"key": r.key, "status": "skipped"} for r in runs if states[r.key] == "finished"]
-    todo = [r for r in runs if states[r.key] != "finished"]
+    queue = [r for r in runs if states[r.key] != "finished"]
+    # A Ray cluster schedules every run at once; elsewhere at most ``workers`` are in
+    # flight, so that a stopped run can keep the queued ones from starting.
+    unbounded = backend == "ray" and ray_address is not None and workers is None
     workers = workers or os.cpu_count() or 1
+    limit = len(queue) if unbounded else workers
     submit, poll, shutdown = (_ray_backend if backend == "ray" else _local_backend)(
         workers, ray_address
     )
-    handles = {submit(r): r for r in todo}
+    handles: dict[Any, PlannedRun] = {}
     done_keys = {r["key"] for r in results}
-    failed = 0
+    failed = stopped = 0
+
+    def fill() -> None:
+        while queue and len(handles) < limit and not stopped:
+            run = queue.pop(0)
+            handles[submit(run)] = run
 
     def report() -> None:
         if on_progress is not None:
@@ -221,12 +232,13 @@ def run_grid(
             )
             on_progress(
                 GridProgress(
-                    steps, sum(r.total_steps for r in runs), len(done_keys) - failed,
-                    min(len(handles), workers), failed, len(runs),
+                    steps, sum(r.total_steps for r in runs), len(done_keys) - failed - stopped,
+                    len(handles), failed, len(runs),
                 )
             )  # fmt: skip
 
     try:
+        fill()
         report()
         while handles:
             for handle, outcome in poll(list(handles), poll_s):
@@ -235,11 +247,22 @@ def run_grid(
                     failed += 1
                     outcome = {"key": run.key, "status": "failed", "error": _message(outcome)}
                     log.error("%s failed: %s", run.key, outcome["error"])
+                elif outcome["status"] == "stopped":
+                    # A run stopped on its own (its worker got SIGTERM or SIGINT) was
+                    # stopped on purpose, e.g. to free its core: its place is not refilled.
+                    stopped += 1
+                    log.warning(
+                        "%s was stopped: no further run of the grid starts; the runs in "
+                        "progress go on to their end",
+                        run.key,
+                    )
                 results.append(outcome)
                 done_keys.add(run.key)
+            fill()
             report()
     finally:
         shutdown()
+    results += [{"key": r.key, "status": "not started"} for r in queue]
     order = {r.key: i for i, r in enumerate(runs)}
     return sorted(results, key=lambda r: order[r["key"]])
 
