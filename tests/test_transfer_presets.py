@@ -121,3 +121,22 @@ def test_mixing_options_without_mixing_are_refused():
             TransferConfig(sources=("x",), **kw)
         assert TransferConfig(sources=("x",), preset="paper", **kw).p_start == 0.0
         assert TransferConfig(sources=("x",), p_start=0.2, **kw).init_target  # finetune + mix
+
+
+def test_every_transfer_option_of_the_command_reaches_the_config():
+    from turret.cli.training import TransferCommand, transfer_config
+
+    # A value of each option that differs from the paper preset's (and from the default).
+    given = {
+        "preset": "paper", "weighting": "performance", "p_start": 0.3, "p_ramp_fraction": 0.2,
+        "omega_temperature": 0.5, "omega_distance": "relative", "mix_output": True,
+        "lateral": "additive", "adapters": True, "learn_p": True, "init_target": True,
+    }  # fmt: skip
+    model = StructuredConfig(hidden=16)
+    cfg = transfer_config(TransferCommand(env="Hopper", source=("a", "b"), model=model, **given))
+    assert cfg.sources == ("a", "b") and cfg.target == model
+    assert {k: getattr(cfg, k) for k in given} == given
+    # the options of the command that configure TURRET's transfer are all covered above
+    from turret.cli.training import _TURRET_ONLY
+
+    assert set(_TURRET_ONLY) - {"init_from", "model"} == set(given)

@@ -18,7 +18,7 @@ from turret.nn.structured import StructuredConfig
 from turret.nn.swat import SWATConfig
 from turret.persist.config import PPOConfig, RunConfig
 from turret.transfer.cat import CATConfig
-from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferPreset
+from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,22 +225,22 @@ def _target_decoder_from_sources(cfg: TransferCommand) -> TransferCommand:
 
 def transfer_command(cfg: TransferCommand) -> None:
     """Train a target robot from frozen source policies (TURRET's transfer, or CAT's)."""
-    from turret.transfer.config import TransferConfig
-
     _check_method_options(cfg)
     if cfg.method == "cat":
         model: Any = dataclasses.replace(cfg.cat, sources=cfg.source)
         _train(_transfer_run(cfg), model)
         return
-    cfg = _target_decoder_from_sources(cfg)
-    model = TransferConfig(
-        sources=cfg.source, preset=cfg.preset, weighting=cfg.weighting, p_start=cfg.p_start,
-        p_ramp_fraction=cfg.p_ramp_fraction, omega_temperature=cfg.omega_temperature,
-        omega_distance=cfg.omega_distance, mix_output=cfg.mix_output, lateral=cfg.lateral,
-        adapters=cfg.adapters, learn_p=cfg.learn_p, init_target=cfg.init_target,
-        target=cfg.model,
-    )  # fmt: skip
-    _train(_transfer_run(cfg), model)
+    _train(_transfer_run(cfg), transfer_config(_target_decoder_from_sources(cfg)))
+
+
+def transfer_config(cfg: TransferCommand) -> TransferConfig:
+    """The ``TransferConfig`` of the command: every option the two share by name, plus
+    ``--source`` as ``sources`` and ``--model.*`` as ``target``."""
+    shared = {f.name for f in dataclasses.fields(TransferConfig)}
+    shared &= {f.name for f in dataclasses.fields(TransferCommand)}
+    return TransferConfig(
+        sources=cfg.source, target=cfg.model, **{name: getattr(cfg, name) for name in shared}
+    )
 
 
 def _transfer_run(cfg: TransferCommand) -> RunConfig:
