@@ -13,7 +13,8 @@ from tests.test_transfer import SIZES, _info, _save_source
 from turret.algos.ppo import train
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
-from turret.persist.config import field_defaults, from_dict, to_dict
+from turret.persist.checkpoint import policy_meta, save_policy
+from turret.persist.config import PPOConfig, field_defaults, from_dict, to_dict
 from turret.transfer.config import TRANSFER_PRESETS, TransferConfig
 from turret.transfer.sources import load_source, make_transfer_policy, nearest_source
 
@@ -52,9 +53,10 @@ def test_a_config_saved_before_presets_reads_as_the_paper_formula():
 
 def test_nearest_source_by_number_of_actions_first_on_a_tie(tmp_path):
     c4, c6 = (_save_source(tmp_path, f"Centipede-{n}", PJ, seed=n) for n in (4, 6))
-    sources = [load_source(p)[0] for p in (c4, c6)]  # 10 and 16 actions
-    assert nearest_source(sources, 16) == 1 and nearest_source(sources, 22) == 1
-    assert nearest_source(sources, 10) == 0 and nearest_source(sources, 13) == 0  # tie
+    actions = [load_source(p)[0].log_std.numel() for p in (c4, c6)]
+    assert actions == [10, 16]
+    assert nearest_source(actions, 16) == 1 and nearest_source(actions, 22) == 1
+    assert nearest_source(actions, 10) == 0 and nearest_source(actions, 13) == 0  # tie
 
 
 def test_init_target_copies_the_nearest_source_and_reports_it(tmp_path):
@@ -115,6 +117,77 @@ def test_the_default_preset_is_fine_tuning_from_the_nearest_source(tmp_path):
     torch.testing.assert_close(mine.stddev, theirs.stddev, rtol=0, atol=0)
 
 
+def test_finetune_uses_the_adaptive_rate_only_for_a_start_on_its_own_robot(tmp_path):
+    from turret.algos.ppo import effective_run
+
+    kl = TRANSFER_PRESETS["finetune"]["own_robot_kl"]
+    assert kl > 0 and TRANSFER_PRESETS["paper"]["own_robot_kl"] == 0
+    c4, c6 = (_save_source(tmp_path, f"Centipede-{n}", PJ, seed=n) for n in (4, 6))
+    cfg = TransferConfig(sources=(c4, c6), target=PJ)
+
+    def rate(env, model=cfg, **kw):
+        run = _tiny_turret(tmp_path / "run", env=env, method="turret-transfer", **kw)
+        return effective_run(run, model).ppo.adaptive_kl
+
+    assert rate("Centipede-8") is None  # a new robot: PPO's rate (the nearest is Centipede-6)
+    assert rate("Centipede-6") == kl  # the nearest source is the target's own robot
+    assert rate("Centipede-6-v0") == kl  # the same robot under another spelling
+    assert rate("Centipede-4") == kl
+    assert rate("Centipede-6", env_kwargs='{"ctrl_cost_weight": 0.1}') is None  # another task
+    assert rate("Centipede-6", init_from=c4) is None  # the start is Centipede-4's policy
+    assert rate("Centipede-8", init_from=c4) is None
+    assert rate("Centipede-6", model=dataclasses.replace(cfg, own_robot_kl=0.0)) is None
+    assert rate("Centipede-6", model=TransferConfig(sources=(c6,), preset="paper")) is None
+    no_start = TransferConfig(sources=(c6,), preset="paper", own_robot_kl=kl, target=PJ)
+    assert rate("Centipede-6", model=no_start) is None  # a fresh target starts as nothing
+    ppo = PPOConfig(steps_per_update=128, num_minibatches=2, update_epochs=2)
+    given = dataclasses.replace(ppo, adaptive_kl=kl / 2)
+    assert rate("Centipede-6", ppo=given) == kl / 2  # --ppo.adaptive-kl wins
+    with pytest.raises(ConfigError, match="--own-robot-kl 0 to warm up"):
+        rate("Centipede-6", ppo=dataclasses.replace(ppo, lr_warmup=3))
+    assert rate("Centipede-8", ppo=dataclasses.replace(ppo, lr_warmup=3)) is None
+    # the own robot's source listed after another task's with its number of actions: the
+    # nearest source is the first of them, which is not the target's robot
+    other = tmp_path / "other_task"
+    other.mkdir()
+    info = dataclasses.replace(_info("Centipede-6"), env_kwargs={"ctrl_cost_weight": 0.1})
+    policy = load_source(c6)[0]
+    save_policy(other / "model", policy, policy_meta("turret", PJ, info, "graph"))
+    assert rate("Centipede-6", model=TransferConfig(sources=(str(other), c6))) is None
+    assert rate("Centipede-6", model=TransferConfig(sources=(c6, str(other)))) == kl
+
+
+def test_a_self_transfer_records_its_adaptive_rate_and_resumes(tmp_path):
+    from tests.test_presets import _rows, train_killed_and_resumed
+
+    kl = TRANSFER_PRESETS["finetune"]["own_robot_kl"]
+    c6 = _save_source(tmp_path, "Centipede-6", PJ, seed=6)
+    cfg = TransferConfig(sources=(c6,), target=PJ)
+
+    def make_run(run_dir, **kw):
+        return _tiny_turret(run_dir, env="Centipede-6", method="turret-transfer", **kw)
+
+    train_killed_and_resumed(tmp_path, make_run, cfg, kill_at=2)  # the same command resumes
+    assert _rows(tmp_path / "killed") == _rows(tmp_path / "full")
+    saved = json.loads((tmp_path / "killed" / "config.json").read_text())
+    assert saved["run"]["ppo"]["adaptive_kl"] == kl and saved["model"]["own_robot_kl"] == kl
+    # PPO's rate anneals (3e-4 * (1 - k / 4) at update k); the adaptive one is not annealed
+    train(make_run(tmp_path / "off"), dataclasses.replace(cfg, own_robot_kl=0.0))
+    annealed = [3e-4 * (1 - k / 4) for k in range(4)]
+    for run_dir, anneals in (("off", True), ("full", False)):
+        rates = [float(r["charts/learning_rate"]) for r in _rows(tmp_path / run_dir)]
+        assert (rates == pytest.approx(annealed)) is anneals
+
+
+def test_a_finetune_config_saved_before_own_robot_kl_reads_as_ppos_rate():
+    old = to_dict(TransferConfig(sources=("x",)))
+    del old["own_robot_kl"]
+    assert from_dict(TransferConfig, old).own_robot_kl == 0.0
+    assert field_defaults(TransferConfig)["own_robot_kl"] == 0.0  # a resume's missing key
+    today = from_dict(TransferConfig, {"sources": ["x"]}, saved=False)
+    assert today.own_robot_kl == TRANSFER_PRESETS["finetune"]["own_robot_kl"]
+
+
 def test_mixing_options_without_mixing_are_refused():
     for kw in ({"mix_output": True}, {"weighting": "performance"}, {"omega_temperature": 0.5}):
         with pytest.raises(ConfigError, match=r"only act\(s\) while p < 1.*--preset paper"):
@@ -131,6 +204,7 @@ def test_every_transfer_option_of_the_command_reaches_the_config():
         "preset": "paper", "weighting": "performance", "p_start": 0.3, "p_ramp_fraction": 0.2,
         "omega_temperature": 0.5, "omega_distance": "relative", "mix_output": True,
         "lateral": "additive", "adapters": True, "learn_p": True, "init_target": True,
+        "own_robot_kl": 0.02,
     }  # fmt: skip
     model = StructuredConfig(hidden=16)
     cfg = transfer_config(TransferCommand(env="Hopper", source=("a", "b"), model=model, **given))

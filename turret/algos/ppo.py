@@ -106,6 +106,14 @@ def train(
     validate(cfg)
     spec = get_method(cfg.method)
     model_cfg = spec.config_cls() if model_cfg is None else model_cfg
+    given, cfg = cfg, effective_run(cfg, model_cfg)
+    for f in dataclasses.fields(PPOConfig):
+        if getattr(cfg.ppo, f.name) != getattr(given.ppo, f.name):
+            log.info(
+                "--ppo.%s %s from the %s config (see its --help)",
+                f.name.replace("_", "-"), getattr(cfg.ppo, f.name), cfg.method,
+            )  # fmt: skip
+    validate(cfg)  # again: the model may have set PPO settings
     p = cfg.ppo
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
@@ -498,9 +506,21 @@ def build_policy(spec: MethodSpec, info: EnvInfo, model_cfg: Any) -> nn.Module:
     return policy
 
 
+def effective_run(cfg: RunConfig, model_cfg: Any) -> RunConfig:
+    """The run as it trains: a model config with a ``run_ppo(run)`` method sets the PPO
+    settings (``TransferConfig``: the adaptive rate for a start on its own robot), so
+    ``config.json`` records the settings that trained. Idempotent.
+
+    Raises:
+        ConfigError: the model's PPO settings conflict with the run's.
+    """
+    run_ppo = getattr(model_cfg, "run_ppo", None)
+    return cfg if run_ppo is None else dataclasses.replace(cfg, ppo=run_ppo(cfg))
+
+
 def run_config_dict(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[dict, dict]:
     """``(config.json content, the part of it that must match on resume)``."""
-    run = to_dict(cfg)
+    run = to_dict(effective_run(cfg, model_cfg))
     model = to_dict(model_cfg)
     compare = {"run": {k: v for k, v in run.items() if k not in RunConfig.EXECUTION_FIELDS}}
     compare["model"] = model

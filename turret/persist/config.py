@@ -90,7 +90,7 @@ class RunConfig:
     resume: bool = False
     """Continue the run in --run-dir from its last checkpoint."""
     init_from: str | None = None
-    """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md). On the source's own robot add --ppo.adaptive-kl 0.01: at PPO's usual rate the first updates wreck a trained policy (docs/transfer_study.md)."""
+    """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md). On the source's own robot add --ppo.adaptive-kl 0.01: at PPO's usual rate the first updates wreck a trained policy (docs/transfer_study.md); `turret transfer`'s default preset does so by itself (--own-robot-kl)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always after the last)."""
     env_threads: int = 0

@@ -7,6 +7,7 @@ from typing import Literal
 
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
+from turret.persist.config import PPOConfig, RunConfig
 
 #: Values of ``TransferConfig.omega_distance`` (and ``turret omega --distance``).
 OMEGA_DISTANCES = ("absolute", "relative")
@@ -25,12 +26,15 @@ _PAPER: dict[str, object] = {
     "adapters": False,
     "learn_p": False,
     "init_target": False,
+    "own_robot_kl": 0.0,
 }
 TRANSFER_PRESETS: dict[str, dict[str, object]] = {
     "paper": _PAPER,
     # Measured best (docs/transfer_study.md): start the target as the source nearest in
     # size and train it; no lateral mixing (p = 1 from the start, the sources are not run).
-    "finetune": {**_PAPER, "p_start": 1.0, "init_target": True},
+    # PPO's rate, except with a start trained on the target's own robot: the KL-adaptive
+    # rate keeps it, where PPO's first updates wreck it.
+    "finetune": {**_PAPER, "p_start": 1.0, "init_target": True, "own_robot_kl": 0.01},
 }
 #: Names of ``TransferConfig.preset``.
 TransferPreset = Literal["finetune", "paper"]
@@ -49,7 +53,7 @@ class TransferConfig:
     """Source policies: run directories of ``turret train --method turret`` or zoo names
     (``turret zoo``). Any number >= 1, of any robots."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
-    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the source nearest in size and trains, no mixing) or paper (the paper's formula exactly); explicit options override it (docs/transfer.md)."""
+    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the source nearest in size and trains, no mixing, with the KL-adaptive rate where that source is of the target's own robot) or paper (the paper's formula exactly); explicit options override it (docs/transfer.md)."""
     weighting: Literal["distance", "performance"] = "distance"
     """``distance``: TURRET's per-state omega from embedding distances. ``performance``:
     the "w/o distance" ablation, omega from each source's mean return on the target."""
@@ -78,6 +82,8 @@ class TransferConfig:
     """p = max(schedule, softmax(theta)_0) with two learned logits theta initialised at (-0.1, 0.01) as in CAT/MIKT (0.47 at the start); the schedule still takes p to 1 and removes the sources (an extension; default: from preset)."""
     init_target: bool | None = None
     """Start the target network from a source's weights wherever they fit (``--init-from``'s copy: G, hidden layers, per-joint output, normaliser, log-std), from the source whose robot's number of actions is nearest the target's (the first listed on a tie); RUN/init_from.json says what was copied (an extension; default: from preset)."""
+    own_robot_kl: float | None = None
+    """KL target of PPO's adaptive learning rate when the target starts as a policy of its own robot (the start's env id and env kwargs are the target's: self-transfer, or training a policy further); PPO's annealed rate wrecks such a start in its first updates, while on a new robot it fine-tunes faster than the adaptive rate (docs/transfer_study.md). 0: PPO's rate on the own robot too. --ppo.adaptive-kl wins where given (default: from preset)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -119,6 +125,10 @@ class TransferConfig:
                 f"omega_temperature must be positive, got {self.omega_temperature}; "
                 "1 is the paper's omega"
             )
+        if not self.own_robot_kl >= 0:
+            raise ConfigError(
+                f"own_robot_kl must be >= 0 (0: PPO's annealed rate), got {self.own_robot_kl}"
+            )
         if not 0.0 <= self.p_start <= 1.0:
             raise ConfigError(f"p_start must be in [0, 1], got {self.p_start}")
         if not 0.0 <= self.p_ramp_fraction <= 1.0:
@@ -152,6 +162,32 @@ class TransferConfig:
                 "--p-start below 1"
             )
 
+    def run_ppo(self, run: RunConfig) -> PPOConfig:
+        """The PPO settings ``run`` trains with (``turret.algos.ppo.effective_run``): its
+        own, with the adaptive rate at ``own_robot_kl`` where ``--ppo.adaptive-kl`` is not
+        given and the target starts as a policy of its own robot.
+
+        Raises:
+            ConfigError: ``--ppo.lr-warmup`` where the adaptive rate would apply.
+            CheckpointError: a source (or ``init_from``) has no readable checkpoint.
+        """
+        from turret.transfer.sources import own_robot_start
+
+        ppo = run.ppo
+        if not self.own_robot_kl or ppo.adaptive_kl is not None:
+            return ppo
+        start = own_robot_start(self, run)
+        if start is None:
+            return ppo
+        if ppo.lr_warmup:
+            raise ConfigError(
+                f"--ppo.lr-warmup warms up PPO's annealed rate, but the target starts as "
+                f"{start!r}, a policy of its own robot, which trains with the KL-adaptive "
+                f"rate (--own-robot-kl {self.own_robot_kl}); add --own-robot-kl 0 to warm up "
+                "PPO's rate instead"
+            )
+        return dataclasses.replace(ppo, adaptive_kl=self.own_robot_kl)
+
     @classmethod
     def legacy_defaults(cls) -> dict:
         """What a config saved before transfer presets stands for: the ``paper`` formula
@@ -172,7 +208,7 @@ class TransferConfig:
     @classmethod
     def upgrade_dict(cls, d: dict) -> dict:
         """A saved config in today's form (``turret.persist.config.from_dict``)."""
-        if "preset" in d:
-            return dict(d)
+        if "preset" in d:  # saved before own_robot_kl: it trained at PPO's rate
+            return {"own_robot_kl": 0.0, **d}
         legacy = {k: v for k, v in cls.legacy_defaults().items() if k != "target"}
         return {**legacy, **d}
