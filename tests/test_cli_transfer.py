@@ -280,3 +280,44 @@ def test_transfer_cli_gives_the_target_its_per_joint_sources_decoder(tmp_path, c
     model = json.loads((run / "config.json").read_text())["model"]
     assert model["preset"] == "finetune" and model["target"]["action_decoder"] == "per_joint"
     assert json.loads((run / "init_from.json").read_text())["fresh"] == []  # a complete start
+
+
+def test_transfer_cli_gives_the_target_its_sources_network_and_a_start_that_acts_alike(
+    tmp_path, capsys
+):
+    """`turret transfer --env Hopper --source Hopper`: the zoo's Hopper is a ``paper``
+    network and the command's default is ``lean``; without --model.* options the target
+    is the source's network, so that the start acts as the source does, and on the source's
+    own robot it trains with the adaptive rate (``own_robot_kl``)."""
+    import torch
+    from test_transfer import _info
+
+    from turret.cli.training import TransferCommand, _target_network_from_sources, transfer_config
+    from turret.nn.structured import StructuredConfig
+    from turret.persist.config import from_dict
+    from turret.transfer.sources import load_source, make_transfer_policy
+
+    src = _save_source(tmp_path, "Centipede-3", SMALL, seed=1)
+    source = load_source(src)[0]
+    run = tmp_path / "run"
+    main([
+        "transfer", "--env", "Centipede-3", "--source", src, "--total-timesteps", "64",
+        "--num-envs", "4", "--ppo.steps-per-update", "64", "--ppo.num-minibatches", "2",
+        "--run-dir", str(run),
+    ])  # fmt: skip
+    assert "the target network is the sources' (paper preset" in capsys.readouterr().out
+    saved = json.loads((run / "config.json").read_text())
+    assert from_dict(StructuredConfig, saved["model"]["target"]) == source.cfg == SMALL
+    assert saved["run"]["ppo"]["adaptive_kl"] == 0.01  # the source's own robot
+    assert json.loads((run / "init_from.json").read_text())["fresh"] == []
+    # the start (rebuilt as the run built it) acts exactly as the source
+    cfg = _target_network_from_sources(TransferCommand(env="Centipede-3", source=(src,)))
+    start = make_transfer_policy(_info("Centipede-3"), transfer_config(cfg)).target
+    obs = torch.randn(16, *_info("Centipede-3").obs_shape)
+    with torch.no_grad():
+        mine, theirs = start.distribution(obs), source.distribution(obs)
+    torch.testing.assert_close(mine.mean, theirs.mean, rtol=0, atol=0)
+    torch.testing.assert_close(mine.stddev, theirs.stddev, rtol=0, atol=0)
+    # --model.* options keep the target's network the user's
+    given = TransferCommand(env="Centipede-3", source=(src,), model=SMALL_LEAN)
+    assert _target_network_from_sources(given).model == SMALL_LEAN

@@ -204,25 +204,38 @@ def _check_method_options(cfg: TransferCommand) -> None:
         raise ConfigError("--cat.* options need --method cat")
 
 
-def _target_decoder_from_sources(cfg: TransferCommand) -> TransferCommand:
-    """With sources that all have the per-joint decoder, the target gets it too.
+def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
+    """The target network takes the sources' where the command leaves it open.
 
-    Lateral connections and a complete ``init_target`` copy need the sources' decoder, and
-    the command's default network has the global one, so ``turret transfer --source
-    Centipede-4-pj ...`` would otherwise stop with a mismatch.
+    Without ``--model.*`` options and with sources of one network, the target is that
+    network, so that a start copied from a source (``init_target``, ``--init-from``) acts as
+    the source does: the command's default network is ``lean``, the zoo's Hopper is
+    ``paper``, and a partial copy into another network starts as another policy. Otherwise,
+    with sources that all have the per-joint decoder the target gets it too (lateral
+    connections and a complete start need the sources' decoder).
     """
     from turret.algos.loading import resolve_source
-    from turret.experiments.zoo import network_decoder
+    from turret.experiments.zoo import network_config
     from turret.persist.checkpoint import read_checkpoint_meta
+    from turret.persist.config import from_dict
 
-    decoders = {
-        network_decoder(read_checkpoint_meta(resolve_source(source) / "model"))
-        for source in cfg.source
-    }
-    if decoders == {"per_joint"} and cfg.model.action_decoder != "per_joint":
+    saved = [network_config(read_checkpoint_meta(resolve_source(s) / "model")) for s in cfg.source]
+    if not saved or any(n is None for n in saved):
+        return cfg  # no source, or not a structured one: TransferConfig says so with the fix
+    networks = [from_dict(StructuredConfig, n) for n in saved]
+    if cfg.model == StructuredConfig() and all(n == networks[0] for n in networks):
+        if networks[0] != cfg.model:
+            print(
+                f"the target network is the sources' ({networks[0].preset} preset, "
+                f"{networks[0].action_decoder} action decoder; --model.* options choose another)"
+            )
+        return dataclasses.replace(cfg, model=networks[0])
+    per_joint = all(n.action_decoder == "per_joint" for n in networks)
+    if per_joint and cfg.model.action_decoder != "per_joint":
         print("the sources have per-joint action decoders; so has the target network")
-        model = dataclasses.replace(cfg.model, action_decoder="per_joint")
-        return dataclasses.replace(cfg, model=model)
+        return dataclasses.replace(
+            cfg, model=dataclasses.replace(cfg.model, action_decoder="per_joint")
+        )
     return cfg
 
 
@@ -233,7 +246,7 @@ def transfer_command(cfg: TransferCommand) -> None:
         model: Any = dataclasses.replace(cfg.cat, sources=cfg.source)
         _train(_transfer_run(cfg), model)
         return
-    _train(_transfer_run(cfg), transfer_config(_target_decoder_from_sources(cfg)))
+    _train(_transfer_run(cfg), transfer_config(_target_network_from_sources(cfg)))
 
 
 def transfer_config(cfg: TransferCommand) -> TransferConfig:
