@@ -8,6 +8,7 @@ from typing import Literal
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import PPOConfig, RunConfig
+from turret.transfer.start import own_robot_start
 
 #: Values of ``TransferConfig.omega_distance`` (and ``turret omega --distance``).
 OMEGA_DISTANCES = ("absolute", "relative")
@@ -171,12 +172,10 @@ class TransferConfig:
             ConfigError: ``--ppo.lr-warmup`` where the adaptive rate would apply.
             CheckpointError: a source (or ``init_from``) has no readable checkpoint.
         """
-        from turret.transfer.sources import own_robot_start
-
         ppo = run.ppo
         if not self.own_robot_kl or ppo.adaptive_kl is not None:
             return ppo
-        start = own_robot_start(self, run)
+        start = own_robot_start(self.sources, self.init_target, run)
         if start is None:
             return ppo
         if ppo.lr_warmup:

@@ -6,13 +6,11 @@ import logging
 
 from turret.algos.loading import resolve_source
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
-from turret.envs.registry import resolve
 from turret.errors import CheckpointError, ConfigError
 from turret.nn.structured import TurretPolicy, make_turret_policy
-from turret.persist.checkpoint import read_checkpoint_meta
-from turret.persist.config import RunConfig
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
+from turret.transfer.start import nearest_source
 
 log = logging.getLogger(__name__)
 
@@ -92,37 +90,6 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
             len(policy.init_report["copied"]), len(policy.init_report["fresh"]),
         )  # fmt: skip
     return policy
-
-
-def nearest_source(action_dims: list[int], action_dim: int) -> int:
-    """Index of the source whose robot's number of actions (``action_dims``) is nearest
-    ``action_dim`` (the first on a tie): the one ``TransferConfig.init_target`` starts the
-    target from."""
-    gaps = [abs(n - action_dim) for n in action_dims]
-    return gaps.index(min(gaps))
-
-
-def own_robot_start(cfg: TransferConfig, run: RunConfig) -> str | None:
-    """The policy the target of ``run`` starts as, if it was trained on the target's own
-    robot (the same robot under ``resolve`` and the same env kwargs), else None.
-
-    The start is ``run.init_from``, else with ``init_target`` the nearest source. Read from
-    the checkpoints' metadata: the target's number of actions is that of an own-robot
-    source, so the nearest source is found without building the robot.
-    """
-    if run.init_from:
-        starts = [run.init_from]
-    elif cfg.init_target:
-        starts = list(cfg.sources)
-    else:
-        return None
-    envs = [read_checkpoint_meta(resolve_source(s) / "model")["env"] for s in starts]
-    target = (resolve(run.env), run.env_kwargs_dict)
-    own = [(resolve(e["env_id"]), e.get("env_kwargs", {})) == target for e in envs]
-    if not any(own):
-        return None
-    start = nearest_source([e["action_dim"] for e in envs], envs[own.index(True)]["action_dim"])
-    return starts[start] if own[start] else None
 
 
 register_method(

@@ -1,0 +1,45 @@
+"""Which trained policy a transfer's target starts as, read from checkpoint metadata.
+
+``TransferConfig.init_target`` starts the target as the source nearest in size, and the
+``finetune`` preset's PPO rate depends on whether that start is a policy of the target's
+own robot (``TransferConfig.own_robot_kl``); both are decided here, before any network is
+built.
+"""
+
+from __future__ import annotations
+
+from turret.algos.loading import resolve_source
+from turret.envs.registry import resolve
+from turret.persist.checkpoint import read_checkpoint_meta
+from turret.persist.config import RunConfig
+
+
+def nearest_source(action_dims: list[int], action_dim: int) -> int:
+    """Index of the source whose robot's number of actions (``action_dims``) is nearest
+    ``action_dim`` (the first on a tie): the one ``TransferConfig.init_target`` starts the
+    target from."""
+    gaps = [abs(n - action_dim) for n in action_dims]
+    return gaps.index(min(gaps))
+
+
+def own_robot_start(sources: tuple[str, ...], init_target: bool, run: RunConfig) -> str | None:
+    """The policy the target of ``run`` starts as, if it was trained on the target's own
+    robot (the same robot under ``resolve`` and the same env kwargs), else None.
+
+    The start is ``run.init_from``, else with ``init_target`` the nearest of ``sources``. Read from
+    the checkpoints' metadata: the target's number of actions is that of an own-robot
+    source, so the nearest source is found without building the robot.
+    """
+    if run.init_from:
+        starts = [run.init_from]
+    elif init_target:
+        starts = list(sources)
+    else:
+        return None
+    envs = [read_checkpoint_meta(resolve_source(s) / "model")["env"] for s in starts]
+    target = (resolve(run.env), run.env_kwargs_dict)
+    own = [(resolve(e["env_id"]), e.get("env_kwargs", {})) == target for e in envs]
+    if not any(own):
+        return None
+    start = nearest_source([e["action_dim"] for e in envs], envs[own.index(True)]["action_dim"])
+    return starts[start] if own[start] else None
