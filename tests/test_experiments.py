@@ -181,6 +181,15 @@ def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
     assert results[1]["status"] == "finished"
 
 
+def _wait_for_rows(proc: subprocess.Popen, metrics: Path, rows: int = 2) -> None:
+    """Waits (up to 120 s) until ``metrics`` has ``rows`` data rows or ``proc`` has ended."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 1 + rows:
+            break
+        time.sleep(0.05)
+
+
 def test_a_killed_grid_restarted_matches_an_uninterrupted_one(tmp_path):
     spec_path = _spec(tmp_path, steps=30 * 64)
     clean = tmp_path / "clean"
@@ -192,11 +201,7 @@ def test_a_killed_grid_restarted_matches_an_uninterrupted_one(tmp_path):
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
     first = killed / "Hopper" / "ppo__s1" / "metrics.csv"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if first.is_file() and len(first.read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.05)
+    _wait_for_rows(proc, first)
     assert proc.poll() is None, "the grid ended before it could be killed"
     os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its workers, mid-run
     proc.wait()
@@ -230,11 +235,7 @@ def test_a_worker_stopped_alone_starts_nothing_in_its_place(tmp_path):
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
     )
     first = out / "Hopper" / "ppo__s1" / "metrics.csv"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if first.is_file() and len(first.read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.05)
+    _wait_for_rows(proc, first)
     workers = _spawned_workers(proc.pid)
     assert proc.poll() is None and len(workers) == 1, "no single worker to stop"
     os.kill(workers[0], signal.SIGTERM)
