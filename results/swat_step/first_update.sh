@@ -11,10 +11,10 @@ for v in "SPEC §5 (lr 3e-4):" "lr 1e-4:--ppo.learning-rate 1e-4" "minibatch 256
     .venv/bin/turret train --env Centipede-4 --method swat --total-timesteps 4096 --num-envs 16 \
       --seed $s --run-dir "$d" $opts > /dev/null 2>&1
     .venv/bin/python -c "
-import csv, sys
-rows = list(csv.DictReader(open(sys.argv[1] + '/metrics.csv')))
-kl = ', '.join(f\"{float(r['losses/approx_kl']):.3f}\" for r in rows)
-cf = ', '.join(f\"{float(r['losses/clipfrac']):.2f}\" for r in rows)
+import sys
+from turret.analysis.metrics import read_curve
+kl = ', '.join(f'{x:.3f}' for x in read_curve(sys.argv[1], 'losses/approx_kl')[1])
+cf = ', '.join(f'{x:.2f}' for x in read_curve(sys.argv[1], 'losses/clipfrac')[1])
 print(f'{sys.argv[2]:18s} seed {sys.argv[3]}: approx KL {kl}; clip fraction {cf}')" "$d" "$name" $s
   done
 done

@@ -6,22 +6,14 @@ Run from the repository root: ``.venv/bin/python results/swat_step/per_seed.py R
 
 from __future__ import annotations
 
-import csv
 import sys
-from pathlib import Path
 
-import numpy as np
-
-from turret.analysis.metrics import area_under_curve, final_return, run_jumpstart
+from turret.analysis.metrics import area_under_curve, final_return, read_curve, run_jumpstart
 
 
 def main(run_dirs: list[str]) -> None:
     for d in run_dirs:
-        with (Path(d) / "metrics.csv").open() as f:
-            rows = list(csv.DictReader(f))
-        ret = [(float(r["global_step"]), r["charts/episodic_return"]) for r in rows]
-        points = np.array([(s, float(v)) for s, v in ret if v not in ("", "nan")])
-        steps, values = points[:, 0], points[:, 1]
+        steps, values = read_curve(d)
         print(
             f"{d}: steps {int(steps[-1])} jumpstart {run_jumpstart(d, steps, values):.1f} "
             f"AUC {area_under_curve(steps, values):.1f} final {final_return(steps, values):.1f}"
