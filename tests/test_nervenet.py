@@ -18,7 +18,13 @@ from turret.algos.policy import EnvInfo, get_method
 from turret.algos.ppo import train
 from turret.envs.morphology import Morphology
 from turret.errors import CheckpointError, ConfigError
-from turret.nn.nervenet import NerveNetConfig, NerveNetPolicy, SnowflakeConfig, node_types
+from turret.nn.nervenet import (
+    NerveNetConfig,
+    NerveNetPolicy,
+    SnowflakeConfig,
+    edge_lists,
+    node_types,
+)
 from turret.persist.config import PPOConfig, RunConfig
 
 CRAWLER = str(Path(__file__).parent / "assets" / "crawler.xml")
@@ -77,6 +83,42 @@ def test_message_passing_is_equivariant_under_node_renumbering(cfg):
         mean, mean_perm = policy.action_mean(obs), renumbered.action_mean(obs[:, perm])
     torch.testing.assert_close(h_perm, h[:, perm], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(mean_perm, mean, rtol=1e-5, atol=1e-6)  # actuator order
+
+
+def _reference_action_mean(policy: NerveNetPolicy, x: torch.Tensor) -> torch.Tensor:
+    """The module docstring's equations, one node and one edge at a time (``x`` already
+    normalised): what the batched, node-major forward must compute."""
+    B, N, _ = x.shape
+    types = policy.types
+    h = [
+        torch.cat([torch.tanh(policy.F_in[types[v]](x[:, v])), policy.type_embedding[types[v]]
+                   .expand(B, -1)], dim=-1)
+        for v in range(N)
+    ]  # fmt: skip
+    for _ in range(policy.cfg.propagation_steps):
+        incoming = [[] for _ in range(N)]
+        for e, (senders, receivers) in edge_lists(policy.morphology, types).items():
+            for u, v in zip(senders, receivers, strict=True):
+                incoming[v].append(policy.messages[e](h[u]))
+        agg = [
+            torch.stack(m).mean(0) if m else torch.zeros_like(h[v]) for v, m in enumerate(incoming)
+        ]
+        h = [policy.gru[types[v]](agg[v], h[v]) for v in range(N)]
+    return torch.stack(
+        [policy.F_out[types[v]](h[v]).squeeze(-1) for v in policy.node_of_action], dim=1
+    )
+
+
+@pytest.mark.parametrize("env_id", ["Centipede-6", "Hopper", CRAWLER])
+def test_the_batched_forward_computes_the_per_node_equations(env_id):
+    info = _info(env_id)
+    torch.manual_seed(0)
+    policy = NerveNetPolicy(info, NerveNetConfig(output_gain=1.0))  # actions far from 0
+    x = _obs(info, batch=7)
+    with torch.no_grad():
+        expected = _reference_action_mean(policy, x)
+        assert expected.abs().max() > 0.1
+        torch.testing.assert_close(policy.action_mean(x), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_a_centipede_4_policy_drives_centipede_12_with_the_same_weights():

@@ -12,6 +12,7 @@ import turret
 from turret.algos.loading import load_policy
 from turret.analysis.metrics import final_return, read_curve
 from turret.experiments.zoo import ZOO_DIR, export_run, list_zoo, network_preset
+from turret.nn.nervenet import NerveNetPolicy
 from turret.nn.structured import TurretPolicy
 
 ENTRIES = list_zoo()
@@ -32,6 +33,13 @@ def test_zoo_entry_loads_and_matches_its_record(entry):
         assert isinstance(policy, MLPPolicy)
         assert entry["preset"] is None and entry["action_decoder"] is None
         assert "--model." not in entry["command"] and "--method ppo" in entry["command"]
+    elif entry["method"] in ("nervenet", "snowflake"):  # the fine-tune baselines' sources
+        assert isinstance(policy, NerveNetPolicy)
+        assert policy.cfg.frozen == (entry["method"] == "snowflake")
+        assert entry["preset"] is None and entry["action_decoder"] is None
+        assert f"--method {entry['method']} " in entry["command"]
+        if entry["method"] == "snowflake":  # its paper's PPO, as the specs train it
+            assert "--ppo.num-minibatches 8 --ppo.clip-coef 0.1" in entry["command"]
     else:
         assert isinstance(policy, TurretPolicy) and meta["method"] == "turret"
         # the network the command names is the one saved (the first entries were trained

@@ -113,17 +113,18 @@ def zoo_command(cfg: ZooConfig) -> None:
         print("the zoo is empty")
         return
     print(
-        f"{'name':<16} {'env':<14} {'method':<8} {'preset':<7} {'decoder':<9} {'steps':>9} "
+        f"{'name':<21} {'env':<14} {'method':<9} {'preset':<7} {'decoder':<9} {'steps':>9} "
         f"{'final return':>12}"
     )
     for e in entries:
         decoder = e.get("action_decoder") or ("global" if e.get("preset") else "-")
         print(
-            f"{e['name']:<16} {e['env']:<14} {e['method']:<8} {e.get('preset') or '-':<7} "
+            f"{e['name']:<21} {e['env']:<14} {e['method']:<9} {e.get('preset') or '-':<7} "
             f"{decoder:<9} {e['steps']:>9,} {e['final_return']:>12.1f}"
         )
     print(
-        "use one as a source: turret transfer --env TARGET --source NAME ... (method ppo: --method cat)"
+        "use one as a source: turret transfer --env TARGET --source NAME ... (method ppo: "
+        "--method cat); fine-tune one: turret train --env TARGET --method METHOD --init-from NAME"
     )
 
 
