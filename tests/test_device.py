@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from tests.test_experiments import _grid_metrics
-from turret.algos.ppo import resolve_device, train
+from turret.algos.ppo import train
+from turret.algos.run_setup import resolve_device
 from turret.errors import ConfigError
 from turret.persist.config import PPOConfig, RunConfig
 

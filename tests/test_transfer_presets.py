@@ -118,7 +118,7 @@ def test_the_default_preset_is_fine_tuning_from_the_nearest_source(tmp_path):
 
 
 def test_finetune_uses_the_adaptive_rate_only_for_a_start_on_its_own_robot(tmp_path):
-    from turret.algos.ppo import effective_run
+    from turret.algos.run_setup import effective_run
 
     kl = TRANSFER_PRESETS["finetune"]["own_robot_kl"]
     assert kl > 0 and TRANSFER_PRESETS["paper"]["own_robot_kl"] == 0

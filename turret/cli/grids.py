@@ -81,7 +81,7 @@ def experiment_command(cfg: ExperimentConfig) -> None:
     planned = plan(spec, cfg.scale, out, cfg.device)
     runs = select(planned, cfg.methods, cfg.seeds, cfg.tasks)
     if cfg.device is not None:
-        from turret.algos.ppo import resolve_device
+        from turret.algos.run_setup import resolve_device
 
         resolve_device(cfg.device)  # no GPU for --device cuda: say so before any run
     states = {r.key: run_state(r) for r in runs}

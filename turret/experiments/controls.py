@@ -44,7 +44,7 @@ def save_untrained(
     """
     from turret.algos.loading import load_policy, resolve_source
     from turret.algos.policy import get_method
-    from turret.algos.ppo import env_info_of, make_vec_env
+    from turret.algos.run_setup import env_info_of, make_vec_env
     from turret.persist.checkpoint import policy_meta, save_policy
     from turret.persist.config import RunConfig
 

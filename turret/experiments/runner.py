@@ -60,7 +60,7 @@ def run_state(run: PlannedRun) -> State:
         CheckpointError: its ``config.json`` or ``model.json`` is not valid JSON.
     """
     from turret.algos.policy import get_method
-    from turret.algos.ppo import run_config_dict
+    from turret.algos.run_setup import run_config_dict
     from turret.persist.config import RunConfig, field_defaults
 
     path = Path(run.run.resolved_run_dir)

@@ -164,7 +164,7 @@ class TransferConfig:
             )
 
     def run_ppo(self, run: RunConfig) -> PPOConfig:
-        """The PPO settings ``run`` trains with (``turret.algos.ppo.effective_run``): its
+        """The PPO settings ``run`` trains with (``turret.algos.run_setup.effective_run``): its
         own, with the adaptive rate at ``own_robot_kl`` where ``--ppo.adaptive-kl`` is not
         given and the target starts as a policy of its own robot.
 

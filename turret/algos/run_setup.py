@@ -1,0 +1,164 @@
+"""What a training run is built from, before and around ``turret.algos.ppo.train``'s loop:
+its envs, its policy (``--init-from`` included), its device, its ``config.json``, and the
+checkpointed training state that lets a resumed run continue bit for bit."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from turret.algos.flat_adam import FlatAdam
+from turret.algos.normalize import RewardScaler
+from turret.algos.policy import EnvInfo, MethodSpec, Policy
+from turret.algos.vec_env import VecEnv, make_env
+from turret.errors import ConfigError
+from turret.persist.config import RunConfig, to_dict
+from turret.persist.provenance import code_version
+
+log = logging.getLogger(__name__)
+
+
+def initialise_policy(policy: nn.Module, spec: MethodSpec, source: str) -> dict[str, Any]:
+    """``--init-from``: the policy starts from ``source``'s weights where they fit.
+
+    Returns:
+        What ``RUN/init_from.json`` holds: the copy report and the source's provenance.
+
+    Raises:
+        ConfigError: the method cannot be initialised from another policy.
+        CheckpointError: the source is missing, not a structured policy, or nothing fits.
+    """
+    from turret.algos.loading import load_policy, resolve_source
+
+    if not hasattr(policy, "initialise_from"):
+        raise ConfigError(
+            f"--init-from: method {spec.name!r} cannot start from another policy's weights; "
+            "use --method turret (the baselines add their own)."
+        )
+    source_policy, meta = load_policy(resolve_source(source))
+    report = policy.initialise_from(source_policy)
+    log.info(
+        "initialised from %s: %d tensors copied, %d fresh", source, len(report["copied"]),
+        len(report["fresh"]),
+    )  # fmt: skip
+    return {
+        "source": source,
+        "source_env": meta.get("env", {}).get("env_id"),
+        "source_method": meta.get("method"),
+        "source_global_step": meta.get("global_step"),
+        "source_code_version": meta.get("code_version"),
+        **report,
+    }
+
+
+def training_state(
+    policy: nn.Module,
+    optimizer: FlatAdam,
+    reward_scaler: RewardScaler,
+    envs: VecEnv,
+    progress: dict[str, Any],
+) -> dict[str, Any]:
+    """Everything a resumed run needs to continue exactly (see ``restore_training_state``)."""
+    return {
+        "policy": policy.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "reward_scaler": reward_scaler.state_dict(),
+        "envs": envs.state_dict(),
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "numpy": list(np.random.get_state()),
+            # the action noise of a policy on a GPU comes from that device's generator
+            **({"cuda": torch.cuda.get_rng_state()} if _on_cuda(policy) else {}),
+        },
+        "progress": progress,
+    }
+
+
+def restore_training_state(
+    state: dict[str, Any],
+    policy: nn.Module,
+    optimizer: FlatAdam,
+    reward_scaler: RewardScaler,
+    envs: VecEnv,
+) -> dict[str, Any]:
+    """Loads ``training_state``'s output in place; returns its ``progress``."""
+    policy.load_state_dict(state["policy"])
+    optimizer.load_state_dict(state["optimizer"])
+    reward_scaler.load_state_dict(state["reward_scaler"])
+    envs.load_state_dict(state["envs"])
+    torch.set_rng_state(state["rng"]["torch"])
+    np.random.set_state(tuple(state["rng"]["numpy"]))
+    if "cuda" in state["rng"] and _on_cuda(policy):
+        torch.cuda.set_rng_state(state["rng"]["cuda"])
+    return state["progress"]
+
+
+def _on_cuda(policy: nn.Module) -> bool:
+    return next(policy.parameters()).device.type == "cuda"
+
+
+def resolve_device(name: str) -> torch.device:
+    """``--device``: ``cpu``, ``cuda``, or ``auto`` (cuda where torch sees a GPU).
+
+    Raises:
+        ConfigError: ``cuda`` asked for where torch sees no GPU.
+    """
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"--device cuda: torch {torch.__version__} sees no CUDA GPU here (a CPU build, or "
+            "no driver); use --device cpu, or auto to take a GPU only where there is one"
+        )
+    if name not in ("cpu", "cuda"):
+        raise ConfigError(f"--device must be cpu, cuda or auto, got {name!r}")
+    return torch.device(name)
+
+
+def make_vec_env(cfg: RunConfig, spec: MethodSpec) -> VecEnv:
+    """The run's envs: ``num_envs`` copies of ``cfg.env`` in ``spec.obs_mode``."""
+    fn = functools.partial(make_env, cfg.env, spec.obs_mode, cfg.env_kwargs_dict)
+    return VecEnv([fn] * cfg.num_envs, seed=cfg.seed, threads=cfg.env_threads)
+
+
+def env_info_of(envs: VecEnv, env_id: str, env_kwargs: dict[str, Any] | None = None) -> EnvInfo:
+    morphology = getattr(envs.envs[0].unwrapped, "morphology", None)
+    return EnvInfo(env_id, envs.obs_shape, envs.action_dim, morphology, dict(env_kwargs or {}))
+
+
+def build_policy(spec: MethodSpec, info: EnvInfo, model_cfg: Any) -> nn.Module:
+    """``spec.factory(info, model_cfg)``, checked against the ``Policy`` protocol."""
+    if spec.obs_mode == "graph" and info.morphology is None:
+        raise ConfigError(f"method {spec.name!r} needs a robot graph; {info.env_id!r} has none")
+    policy = spec.factory(info, model_cfg)
+    if not isinstance(policy, Policy):
+        raise TypeError(f"method {spec.name!r}: factory returned {type(policy).__name__}")
+    return policy
+
+
+def effective_run(cfg: RunConfig, model_cfg: Any) -> RunConfig:
+    """The run as it trains: a model config with a ``run_ppo(run)`` method sets the PPO
+    settings (``TransferConfig``: the adaptive rate for a start on its own robot), so
+    ``config.json`` records the settings that trained. Idempotent.
+
+    Raises:
+        ConfigError: the model's PPO settings conflict with the run's.
+    """
+    run_ppo = getattr(model_cfg, "run_ppo", None)
+    return cfg if run_ppo is None else dataclasses.replace(cfg, ppo=run_ppo(cfg))
+
+
+def run_config_dict(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[dict, dict]:
+    """``(config.json content, the part of it that must match on resume)``."""
+    run = to_dict(effective_run(cfg, model_cfg))
+    model = to_dict(model_cfg)
+    compare = {"run": {k: v for k, v in run.items() if k not in RunConfig.EXECUTION_FIELDS}}
+    compare["model"] = model
+    full = {"run": run, "method": spec.name, "obs_mode": spec.obs_mode, "model": model}
+    return {**full, "code_version": code_version()}, compare
