@@ -2,8 +2,9 @@
 
 Every node and every edge runs its GRU or message MLP at each of the ``T`` propagation
 steps, so NerveNet's cost grows with the robot's size and is mostly matrix products; this
-prints, per robot, the FLOPs of one forward + backward of ``evaluate_actions`` on a
-minibatch (``torch.utils.flop_counter``), the best time over ``--repeats`` blocks of 20,
+prints, per robot, the FLOPs of one PPO minibatch as training runs it
+(``turret.algos.ppo.minibatch_gradients``: forward, loss and backward;
+``torch.utils.flop_counter``), the best time over ``--repeats`` blocks of 20,
 and their ratio (GFLOP/s on one thread), next to what the same thread does on one large
 matrix product (the ceiling).
 
@@ -13,6 +14,7 @@ matrix product (the ceiling).
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 import warnings
 
@@ -21,13 +23,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import turret
 from turret.algos.policy import EnvInfo
+from turret.algos.ppo import minibatch_gradients
 from turret.nn.nervenet import NerveNetConfig, NerveNetPolicy
-
-
-def minibatch_step(policy: NerveNetPolicy, obs: torch.Tensor, actions: torch.Tensor) -> None:
-    """One forward + backward of PPO's per-sample terms (log-prob and value)."""
-    log_prob, _, value = policy.evaluate_actions(obs, actions)
-    (log_prob.mean() + value.mean()).backward()
+from turret.persist.config import PPOConfig
 
 
 def main() -> None:
@@ -53,15 +51,18 @@ def main() -> None:
         policy = NerveNetPolicy(info, NerveNetConfig())
         obs = torch.randn(args.batch, *info.obs_shape)
         actions = torch.randn(args.batch, info.action_dim)
+        # old log-probs, advantages, returns, old values: any finite numbers cost the same
+        batch = (obs, actions, torch.randn(args.batch) - 3, *torch.randn(3, args.batch))
+        minibatch_step = functools.partial(minibatch_gradients, policy, PPOConfig(), *batch)
         with FlopCounterMode(display=False) as counter:
-            minibatch_step(policy, obs, actions)
+            minibatch_step()
         for _ in range(5):  # warm-up
-            minibatch_step(policy, obs, actions)
+            minibatch_step()
         best = float("inf")
         for _ in range(args.repeats):
             t = time.perf_counter()
             for _ in range(20):
-                minibatch_step(policy, obs, actions)
+                minibatch_step()
             best = min(best, (time.perf_counter() - t) / 20)
         gflop = counter.get_total_flops() / 1e9
         print(

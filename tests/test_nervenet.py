@@ -95,9 +95,10 @@ def _reference_action_mean(policy: NerveNetPolicy, x: torch.Tensor) -> torch.Ten
                    .expand(B, -1)], dim=-1)
         for v in range(N)
     ]  # fmt: skip
+    edges = edge_lists(policy.morphology, types)
     for _ in range(policy.cfg.propagation_steps):
         incoming = [[] for _ in range(N)]
-        for e, (senders, receivers) in edge_lists(policy.morphology, types).items():
+        for e, (senders, receivers) in edges.items():
             for u, v in zip(senders, receivers, strict=True):
                 incoming[v].append(policy.messages[e](h[u]))
         agg = [
