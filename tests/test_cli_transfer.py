@@ -265,8 +265,9 @@ def test_a_transfer_run_can_be_a_source(tmp_path, two_sources):
     assert policy.morphology.name == "Centipede-3"
 
 
-def test_transfer_cli_gives_the_target_its_per_joint_sources_decoder(tmp_path, capsys):
-    pj = dataclasses.replace(SMALL, action_decoder="per_joint")
+@pytest.mark.parametrize("decoder", ["per_joint", "per_joint_local"])
+def test_transfer_cli_gives_the_target_its_per_joint_sources_decoder(tmp_path, capsys, decoder):
+    pj = dataclasses.replace(SMALL, action_decoder=decoder)
     src = _save_source(tmp_path, "Centipede-2", pj, seed=1)
     run = tmp_path / "run"
     main([
@@ -276,9 +277,9 @@ def test_transfer_cli_gives_the_target_its_per_joint_sources_decoder(tmp_path, c
         "--model.readout-heads", "2", "--model.s-emb-dim", "8", "--model.out-hidden", "12", "10",
         "--run-dir", str(run),
     ])  # fmt: skip
-    assert "so has the target network" in capsys.readouterr().out
+    assert f"sources have {decoder} action decoders; so has the target" in capsys.readouterr().out
     model = json.loads((run / "config.json").read_text())["model"]
-    assert model["preset"] == "finetune" and model["target"]["action_decoder"] == "per_joint"
+    assert model["preset"] == "finetune" and model["target"]["action_decoder"] == decoder
     assert json.loads((run / "init_from.json").read_text())["fresh"] == []  # a complete start
 
 

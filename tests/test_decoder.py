@@ -1,6 +1,9 @@
-"""The per-joint action decoder (``action_decoder="per_joint"``): any graph gets actions."""
+"""The per-joint action decoders (``action_decoder="per_joint"`` and ``"per_joint_local"``):
+any graph gets actions."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 import torch
@@ -19,10 +22,12 @@ from turret.transfer.policy import TransferPolicy
 from turret.transfer.sources import make_transfer_policy
 
 PER_JOINT = StructuredConfig(action_decoder="per_joint")
+LOCAL = StructuredConfig(action_decoder="per_joint_local")
 SMALL = StructuredConfig(
     action_decoder="per_joint", hidden=16, heads=2, readout_heads=2, s_emb_dim=8,
     out_hidden=(12, 10),
 )  # fmt: skip
+SMALL_LOCAL = dataclasses.replace(SMALL, action_decoder="per_joint_local")
 
 
 def _info(env_id: str) -> EnvInfo:
@@ -47,9 +52,52 @@ def test_each_action_is_the_shared_head_on_its_joint_node(preset):
     assert policy.distribution(x).mean.shape == (3, 6)
 
 
-def test_actions_follow_any_reordering_of_the_joints():
+@pytest.mark.parametrize("preset", ["lean", "paper"])
+def test_the_local_head_reads_its_joint_node_alone(preset):
+    policy = make_policy(
+        random_tree(7, seed=1), StructuredConfig(preset=preset, action_decoder="per_joint_local")
+    )
+    net = policy.actor
+    assert net.F_out.layers[0].in_features == 64 and net.F_out.layers[-1].out_features == 1
+    x = torch.randn(3, 7, F_DIM)
+    H = net.G.node_embeddings(x, policy.adjacency)
+    by_hand = torch.stack([net.F_out(H[:, a + 1]).squeeze(-1) for a in range(6)], -1)
+    torch.testing.assert_close(policy.action_mean(x), by_hand)
+    # F_read (s_emb) plays no part in the actions: scrambling it changes none of them
+    with torch.no_grad():
+        for w in net.G.F_read.parameters():
+            w.add_(torch.randn_like(w))
+    torch.testing.assert_close(policy.action_mean(x), by_hand)
+
+
+def _chain(n: int) -> torch.Tensor:
+    """Bool ``[n, n]`` adjacency of the path 0 - 1 - ... - n-1, with self loops."""
+    i = torch.arange(n)
+    return (i[:, None] - i[None, :]).abs() <= 1
+
+
+@pytest.mark.parametrize("decoder", ["per_joint", "per_joint_local"])
+def test_the_local_head_sees_only_its_K_hop_neighbourhood(decoder):
+    cfg = StructuredConfig(action_decoder=decoder)  # K = cfg.num_layers = 3
+    policy = make_policy(random_tree(10, seed=4), cfg)
+    adj = _chain(10)
+    x = torch.randn(2, 10, F_DIM)
+    far = x.clone()
+    far[:, 9] += 3.0  # node 9 is 8 hops from node 1 (actuator 0), 1 hop from node 8
+    with torch.no_grad():
+        before, after = policy.action_mean(x, adj), policy.action_mean(far, adj)
+    assert not torch.allclose(before[:, 7], after[:, 7])  # actuator 7 (node 8) sees node 9
+    near = before[:, : 9 - cfg.num_layers - 1]  # actuators of nodes 1 .. 5: > K hops away
+    if decoder == "per_joint_local":
+        torch.testing.assert_close(after[:, : near.shape[1]], near)
+    else:  # the global s_emb carries node 9 to every joint
+        assert not torch.allclose(after[:, 0], before[:, 0])
+
+
+@pytest.mark.parametrize("cfg", [PER_JOINT, LOCAL], ids=["per_joint", "local"])
+def test_actions_follow_any_reordering_of_the_joints(cfg):
     m = random_tree(9, seed=2)
-    policy = make_policy(m, PER_JOINT)
+    policy = make_policy(m, cfg)
     x, adj = torch.randn(4, 9, F_DIM), adjacency_tensor(m)
     perm = torch.cat([torch.zeros(1, dtype=torch.long), 1 + torch.randperm(8)])  # root stays
     xp, adjp = x[:, perm], adj[perm][:, perm]
@@ -60,10 +108,11 @@ def test_actions_follow_any_reordering_of_the_joints():
     )  # fmt: skip
 
 
+@pytest.mark.parametrize("cfg", [PER_JOINT, LOCAL], ids=["per_joint", "local"])
 @pytest.mark.parametrize("extra", [1, 6])
-def test_padded_nodes_change_no_real_joints_action(extra):
+def test_padded_nodes_change_no_real_joints_action(extra, cfg):
     m = random_tree(6, seed=3)
-    policy = make_policy(m, PER_JOINT)
+    policy = make_policy(m, cfg)
     x, adj = torch.randn(2, 6, F_DIM), adjacency_tensor(m)
     M = 6 + extra
     x_pad = torch.cat([x, 30 * torch.randn(2, extra, F_DIM)], 1)
@@ -75,8 +124,9 @@ def test_padded_nodes_change_no_real_joints_action(extra):
     torch.testing.assert_close(out[:, :5], policy.action_mean(x), atol=1e-5, rtol=1e-5)
 
 
-def test_a_centipede4_network_drives_centipede12():
-    policy = make_turret_policy(_info("Centipede-4"), PER_JOINT)
+@pytest.mark.parametrize("cfg", [PER_JOINT, LOCAL], ids=["per_joint", "local"])
+def test_a_centipede4_network_drives_centipede12(cfg):
+    policy = make_turret_policy(_info("Centipede-4"), cfg)
     env12 = turret.make("Centipede-12")
     obs, _ = env12.reset(seed=0)
     adj12 = adjacency_tensor(env12.unwrapped.morphology)
@@ -105,14 +155,15 @@ def _source(tmp_path, env_id: str, cfg: StructuredConfig, seed: int) -> str:
     return str(path)
 
 
-def test_transfer_mixes_a_per_joint_head_joint_by_joint(tmp_path):
+@pytest.mark.parametrize("cfg", [SMALL, SMALL_LOCAL], ids=["per_joint", "local"])
+def test_transfer_mixes_a_per_joint_head_joint_by_joint(tmp_path, cfg):
     sources = (
-        _source(tmp_path, "Centipede-4", SMALL, 1),
-        _source(tmp_path, "Centipede-6", SMALL, 2),
+        _source(tmp_path, "Centipede-4", cfg, 1),
+        _source(tmp_path, "Centipede-6", cfg, 2),
     )
     torch.manual_seed(0)
     policy: TransferPolicy = make_transfer_policy(
-        _info("Centipede-5"), TransferConfig(sources=sources, preset="paper", target=SMALL)
+        _info("Centipede-5"), TransferConfig(sources=sources, preset="paper", target=cfg)
     )
     policy.set_training_progress(0.2)
     p = float(policy.p)

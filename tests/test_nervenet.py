@@ -110,11 +110,16 @@ def _reference_action_mean(policy: NerveNetPolicy, x: torch.Tensor) -> torch.Ten
     )
 
 
-@pytest.mark.parametrize("env_id", ["Centipede-6", "Hopper", CRAWLER])
+@pytest.mark.parametrize("env_id", ["Centipede-6", "Hopper", "Ant", CRAWLER, "C4 on C12"])
 def test_the_batched_forward_computes_the_per_node_equations(env_id):
-    info = _info(env_id)
     torch.manual_seed(0)
-    policy = NerveNetPolicy(info, NerveNetConfig(output_gain=1.0))  # actions far from 0
+    if env_id == "C4 on C12":  # bound to a robot with fewer types than its weights know
+        policy = NerveNetPolicy(_info("Centipede-4"), NerveNetConfig(output_gain=1.0))
+        policy = policy.for_morphology(_info("Centipede-12").morphology)
+        info = _info("Centipede-12")
+    else:
+        info = _info(env_id)
+        policy = NerveNetPolicy(info, NerveNetConfig(output_gain=1.0))  # actions far from 0
     x = _obs(info, batch=7)
     with torch.no_grad():
         expected = _reference_action_mean(policy, x)
@@ -209,10 +214,19 @@ def test_checkpoint_round_trip_reproduces_actions(tmp_path, method):
     loaded, meta = load_policy(tmp_path / "run")
     assert meta["method"] == method and isinstance(loaded, NerveNetPolicy)
     assert loaded.cfg.frozen == (method == "snowflake")
+    trained = result.policy.state_dict()
+    assert loaded.state_dict().keys() == trained.keys()
+    assert all(torch.equal(v, trained[k]) for k, v in loaded.state_dict().items())
+    # Outputs agree to float rounding only: the trained parameters are views into the
+    # optimiser's flat buffer, and a matmul's last bit can depend on its operands' memory
+    # alignment.
     obs = _obs(_info("Hopper"))
     with torch.no_grad():
-        assert torch.equal(loaded.distribution(obs).mean, result.policy.distribution(obs).mean)
-        assert torch.equal(loaded.value(obs), result.policy.value(obs))
+        close = dict(rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(
+            loaded.distribution(obs).mean, result.policy.distribution(obs).mean, **close
+        )
+        torch.testing.assert_close(loaded.value(obs), result.policy.value(obs), **close)
 
 
 @pytest.mark.parametrize("method", ["nervenet", "snowflake"])

@@ -211,8 +211,8 @@ def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
     network, so that a start copied from a source (``init_target``, ``--init-from``) acts as
     the source does: the command's default network is ``lean``, the zoo's Hopper is
     ``paper``, and a partial copy into another network starts as another policy. Otherwise,
-    with sources that all have the per-joint decoder the target gets it too (lateral
-    connections and a complete start need the sources' decoder).
+    with sources that all have one per-joint decoder a target left at the global one gets it
+    too (lateral connections and a complete start need the sources' decoder).
     """
     from turret.algos.loading import resolve_source
     from turret.experiments.zoo import network_config
@@ -230,11 +230,12 @@ def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
                 f"{networks[0].action_decoder} action decoder; --model.* options choose another)"
             )
         return dataclasses.replace(cfg, model=networks[0])
-    per_joint = all(n.action_decoder == "per_joint" for n in networks)
-    if per_joint and cfg.model.action_decoder != "per_joint":
-        print("the sources have per-joint action decoders; so has the target network")
+    decoder = networks[0].action_decoder
+    shared = all(n.action_decoder == decoder for n in networks)
+    if shared and decoder != "global" and cfg.model.action_decoder == "global":
+        print(f"the sources have {decoder} action decoders; so has the target network")
         return dataclasses.replace(
-            cfg, model=dataclasses.replace(cfg.model, action_decoder="per_joint")
+            cfg, model=dataclasses.replace(cfg.model, action_decoder=decoder)
         )
     return cfg
 

@@ -66,8 +66,8 @@ class StructuredConfig:
     """Mask padded rows out of ``F_read`` (SPEC deviation); False feeds them as zero rows."""
     s_emb_dim: int = 64
     """Width of the state embedding ``s_emb``."""
-    action_decoder: Literal["global", "per_joint"] = "global"
-    """How F_out makes the action means: global (the paper: one MLP from s_emb to all A) or per_joint (one MLP shared by every joint, on [its node's h_v from P, s_emb], so the network acts on any robot's graph; docs/structured_policy.md)."""
+    action_decoder: Literal["global", "per_joint", "per_joint_local"] = "global"
+    """How F_out makes the action means: global (the paper: one MLP from s_emb to all A), per_joint (one MLP shared by every joint, on [its node's h_v from P, s_emb], so the network acts on any robot's graph) or per_joint_local (the same on h_v alone, as NerveNet: a joint's action sees only its K-step neighbourhood; docs/structured_policy.md)."""
     out_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of ``F_out`` and of the value head (lateral mixing acts on these)."""
     activation: Activation = "tanh"
@@ -86,9 +86,10 @@ class StructuredConfig:
         for name, value in PRESETS[self.preset].items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
-        if self.action_decoder not in ("global", "per_joint"):
+        if self.action_decoder not in ("global", "per_joint", "per_joint_local"):
             raise ConfigError(
-                f"action_decoder must be 'global' or 'per_joint', got {self.action_decoder!r}"
+                "action_decoder must be 'global', 'per_joint' or 'per_joint_local', got "
+                f"{self.action_decoder!r}"
             )
         if self.propagation not in ("attention", "mean"):
             raise ConfigError(

@@ -50,6 +50,7 @@ from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.envs.morphology import Morphology
 from turret.errors import CheckpointError, ConfigError
+from turret.nn.typed import gather_gru, gather_mlp, typed_gru, typed_mlp
 
 MAX_LIMB_DEPTH = 4
 
@@ -197,37 +198,45 @@ class NerveNetPolicy(nn.Module):
         self._bind(info.morphology, types, edges)
 
     def _bind(self, morphology: Morphology, types: list[str], edges: dict) -> None:
-        """Index tensors of one robot: nodes per type, edges per type, actions per type.
+        """Index tensors of one robot: each node's, edge's and action's type.
 
-        Plain attributes, not buffers: they follow from the morphology, which the
-        checkpoint's metadata holds; ``_indices`` moves them to the observations' device.
+        A type is a position in this policy's module dicts (``F_in`` / ``gru`` for nodes,
+        ``messages`` for edges, ``F_out`` for actions), whose keys may be more than this
+        robot's types (``for_morphology``). Plain attributes, not buffers: they follow from
+        the morphology, which the checkpoint's metadata holds; ``_indices`` moves them to
+        the observations' device.
         """
         self.morphology, self.types = morphology, types
         self.node_of_action = morphology.action_nodes
         as_tensor = lambda xs: torch.tensor(xs, dtype=torch.long)  # noqa: E731
-        self.nodes_of = {
-            t: as_tensor([v for v, tv in enumerate(types) if tv == t]) for t in sorted(set(types))
-        }
-        self.edges = {e: (as_tensor(s), as_tensor(r)) for e, (s, r) in edges.items()}
-        self.actions_of = {}  # type -> (action indices, their nodes)
-        for a, v in enumerate(self.node_of_action):
-            acts, nodes = self.actions_of.setdefault(types[v], ([], []))
-            acts.append(a)
-            nodes.append(v)
-        self.actions_of = {t: (as_tensor(a), as_tensor(v)) for t, (a, v) in self.actions_of.items()}
+        position = lambda keys: {k: i for i, k in enumerate(keys)}  # noqa: E731
+        node_pos, edge_pos, out_pos = (
+            position(self.gru),
+            position(self.messages),
+            position(self.F_out),
+        )
+        self.node_type = as_tensor([node_pos[t] for t in types])  # [N]
+        senders, receivers, edge_type = [], [], []
+        for e, (s, r) in edges.items():
+            senders += s
+            receivers += r
+            edge_type += [edge_pos[e]] * len(s)
+        self.senders, self.receivers = as_tensor(senders), as_tensor(receivers)  # [E]
+        self.edge_type = as_tensor(edge_type)  # [E]
+        self.action_node = as_tensor(list(self.node_of_action))  # [A]
+        self.action_type = as_tensor([out_pos[types[v]] for v in self.node_of_action])  # [A]
         in_degree = torch.zeros(morphology.num_nodes)
-        for _, r in self.edges.values():
-            in_degree.index_add_(0, r, torch.ones(len(r)))
+        in_degree.index_add_(0, self.receivers, torch.ones(len(receivers)))
         self.in_degree = in_degree.clamp_min(1.0)  # a node without neighbours aggregates 0
         self._device = torch.device("cpu")
 
+    _INDICES = ("node_type", "senders", "receivers", "edge_type", "action_node", "action_type")
+
     def _indices(self, device: torch.device) -> None:
         if device != self._device:
-            move = lambda t: t.to(device)  # noqa: E731
-            self.nodes_of = {k: move(v) for k, v in self.nodes_of.items()}
-            self.edges = {k: (move(s), move(r)) for k, (s, r) in self.edges.items()}
-            self.actions_of = {k: (move(a), move(v)) for k, (a, v) in self.actions_of.items()}
-            self.in_degree, self._device = move(self.in_degree), device
+            for name in (*self._INDICES, "in_degree"):
+                setattr(self, name, getattr(self, name).to(device))
+            self._device = device
 
     def for_morphology(self, morphology: Morphology) -> NerveNetPolicy:
         """The same weights bound to another robot (its node and edge types must be known).
@@ -271,34 +280,35 @@ class NerveNetPolicy(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def node_states(self, obs: Tensor) -> Tensor:
-        """``h^T [B, N, H]`` after ``T`` propagation steps (``obs`` already normalised)."""
-        B, N, _ = obs.shape
-        H = self.cfg.input_dim + self.cfg.type_embedding_dim
-        self._indices(obs.device)
-        h = obs.new_zeros(B, N, H)
-        for t, nodes in self.nodes_of.items():
-            x = self.F_in[t](obs[:, nodes])
-            emb = self.type_embedding[t].expand(B, len(nodes), -1)
-            h[:, nodes] = torch.cat([torch.tanh(x), emb], dim=-1)
+        """``h^T [B, N, H]`` after ``T`` propagation steps (``obs`` already normalised).
+
+        Every layer runs once for all nodes or edges with each one's type's weights
+        (``turret.nn.typed``), not once per type, on node-major ``[N, B, H]`` states.
+        """
+        return self._node_states(obs.transpose(0, 1)).transpose(0, 1)
+
+    def _node_states(self, x: Tensor) -> Tensor:
+        """``node_states`` node-major: ``x [N, B, F]`` -> ``h^T [N, B, H]``."""
+        N, B, _ = x.shape
+        self._indices(x.device)
+        h = torch.tanh(typed_mlp(x, gather_mlp(list(self.F_in.values()), self.node_type)))
+        emb = torch.stack(list(self.type_embedding.values()))[self.node_type]  # [N, 32]
+        h = torch.cat([h, emb.unsqueeze(1).expand(N, B, -1)], dim=-1)
+        gru = gather_gru(list(self.gru.values()), self.node_type)
+        edges = len(self.senders) > 0  # a one-node robot has no messages
+        messages = gather_mlp(list(self.messages.values()), self.edge_type) if edges else None
         for _ in range(self.cfg.propagation_steps):
-            agg = obs.new_zeros(B, N, H)
-            for e, (senders, receivers) in self.edges.items():
-                agg = agg.index_add(1, receivers, self.messages[e](h[:, senders]))
-            agg = agg / self.in_degree.view(1, N, 1)
-            new = torch.empty_like(h)
-            for t, nodes in self.nodes_of.items():
-                out = self.gru[t](agg[:, nodes].reshape(-1, H), h[:, nodes].reshape(-1, H))
-                new[:, nodes] = out.view(B, len(nodes), H)
-            h = new
+            agg = torch.zeros_like(h)
+            if messages is not None:
+                agg = agg.index_add(0, self.receivers, typed_mlp(h[self.senders], messages))
+            h = typed_gru(agg / self.in_degree.view(N, 1, 1), h, gru)
         return h
 
     def action_mean(self, x: Tensor) -> Tensor:
         """``mu [B, A]`` from normalised observations ``x [B, N, F]``."""
-        h = self.node_states(x)
-        mean = x.new_empty(x.shape[0], len(self.node_of_action))
-        for t, (actions, nodes) in self.actions_of.items():
-            mean[:, actions] = self.F_out[t](h[:, nodes]).squeeze(-1)
-        return mean
+        h = self._node_states(x.transpose(0, 1))[self.action_node]  # [A, B, H]
+        out = typed_mlp(h, gather_mlp(list(self.F_out.values()), self.action_type))
+        return out.squeeze(-1).T
 
     def distribution(self, obs: Tensor) -> Normal:
         mean = self.action_mean(self.obs_normalizer(obs))

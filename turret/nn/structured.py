@@ -62,8 +62,8 @@ class TurretPolicy(nn.Module):
     default to the robot the policy was built for; pass another robot's
     ``adjacency_tensor(morphology)`` (and a node mask for padded batches) to read its
     graph. The actor's output width stays this robot's ``A``, except with the per-joint
-    decoder (``action_decoder="per_joint"``), which gives one action per joint of the graph
-    it reads (``action_mean``).
+    decoders (``action_decoder="per_joint"`` or ``"per_joint_local"``), which give one action
+    per joint of the graph it reads (``action_mean``).
 
     Attributes:
         obs_normalizer: ``RunningNorm((F,))``, per feature slot, shared over nodes.
@@ -81,8 +81,11 @@ class TurretPolicy(nn.Module):
         self.cfg = cfg
         self.morphology = morphology
         self.obs_normalizer = RunningNorm((F_dim,))
-        per_joint = cfg.action_decoder == "per_joint"
-        self.actor = StructuredNet(F_dim, action_dim, cfg, output_gain=0.01, per_joint=per_joint)
+        self.actor = StructuredNet(
+            F_dim, action_dim, cfg, output_gain=0.01,
+            per_joint=cfg.action_decoder != "global",
+            joint_context=cfg.action_decoder == "per_joint",
+        )  # fmt: skip
         shared = self.actor.G if cfg.shared_representation else None
         self.critic = StructuredNet(F_dim, 1, cfg, output_gain=1.0, shared_G=shared)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.log_std_init)))
@@ -96,8 +99,8 @@ class TurretPolicy(nn.Module):
 
     def for_morphology(self, morphology: Morphology) -> TurretPolicy:
         """This policy's weights on another robot, for a zero-shot evaluation: a new policy
-        for ``morphology`` initialised from this one (``turret.nn.init_from``); with
-        ``action_decoder="per_joint"`` every weight transfers.
+        for ``morphology`` initialised from this one (``turret.nn.init_from``); with a
+        per-joint ``action_decoder`` every weight transfers.
 
         Raises:
             ConfigError: something would stay freshly initialised (the global decoder's
@@ -112,7 +115,7 @@ class TurretPolicy(nn.Module):
                 f"this policy cannot act on {morphology.name!r} as it is: {report['fresh'][:3]} "
                 "would be freshly initialised (the global action decoder has one output per "
                 "action of its own robot); a policy trained with --model.action-decoder "
-                "per_joint drives any robot"
+                "per_joint drives any robot (so does per_joint_local)"
             )
         return other
 
@@ -194,7 +197,7 @@ class TurretPolicy(nn.Module):
         node_mask: Tensor | None = None,
         lateral: LateralFn | None = None,
     ) -> Tensor:
-        """``F_out(G(x))``: ``[B, A]`` action means; with ``action_decoder="per_joint"``
+        """``F_out(G(x))``: ``[B, A]`` action means; with a per-joint ``action_decoder``
         ``[B, N - 1]`` on any robot's graph (one per joint node; ignore padded ones)."""
         return self.actor(
             self.normalize(obs), self._graph(obs, adjacency, node_mask), node_mask, lateral

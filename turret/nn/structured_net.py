@@ -114,9 +114,12 @@ class StructuredNet(nn.Module):
             once, under the owner, in ``parameters()`` and ``state_dict()``.
         per_joint: Decode one output per joint node with one head shared by all joints
             (``turret.nn.decoder``), instead of ``out_channels`` outputs from ``s_emb``.
+        joint_context: With ``per_joint``, whether the head reads ``s_emb`` beside each
+            joint's ``h_v`` (``per_joint``) or ``h_v`` alone (``per_joint_local``).
 
     Shapes: normalised ``x [B, N, F]`` -> ``[B, out_channels]`` (``[B, N - 1]`` per joint).
-    The head's input is ``s_emb [B, S]``, or ``[B, N - 1, D + S]`` per joint, and its hidden
+    The head's input is ``s_emb [B, S]``, or ``[B, N - 1, D + S]`` per joint (``[B, N - 1, D]``
+    without ``joint_context``), and its hidden
     pre-activations are ``[B, H_j]`` or ``[B, N - 1, H_j]``.
     """
 
@@ -128,6 +131,7 @@ class StructuredNet(nn.Module):
         output_gain: float,
         shared_G: RepresentationModel | None = None,
         per_joint: bool = False,
+        joint_context: bool = True,
     ):
         super().__init__()
         if shared_G is None:
@@ -135,7 +139,11 @@ class StructuredNet(nn.Module):
         else:  # a plain attribute, not a submodule (see Args)
             object.__setattr__(self, "G", shared_G)
         self.per_joint = per_joint
-        in_width = cfg.hidden + cfg.s_emb_dim if per_joint else cfg.s_emb_dim
+        self.joint_context = joint_context
+        if per_joint:
+            in_width = cfg.hidden + (cfg.s_emb_dim if joint_context else 0)
+        else:
+            in_width = cfg.s_emb_dim
         self.F_out = MLP(
             in_width, cfg.out_hidden, 1 if per_joint else out_channels, cfg.activation,
             output_gain=output_gain,
@@ -148,13 +156,14 @@ class StructuredNet(nn.Module):
     def features(
         self, x: Tensor, adjacency: Tensor | Graph, node_mask: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        """``(s_emb, the head's input)``: ``s_emb`` itself, or per joint ``[h_v || s_emb]``."""
+        """``(s_emb, the head's input)``: ``s_emb`` itself, or per joint ``[h_v || s_emb]``
+        (``h_v`` alone without ``joint_context``; ``s_emb`` is still returned, for omega)."""
         if not self.per_joint:
             s_emb = self.G(x, adjacency, node_mask)
             return s_emb, s_emb
         H = self.G.node_embeddings(x, adjacency, node_mask)
         s_emb = self.G.F_read(H, node_mask)
-        return s_emb, joint_inputs(H, s_emb)
+        return s_emb, joint_inputs(H, s_emb if self.joint_context else None)
 
     def head(self, head_in: Tensor, lateral: LateralFn | None = None) -> Tensor:
         """``F_out`` on its input (see ``features``), optionally mixing its pre-activations."""
