@@ -119,8 +119,8 @@ class StructuredNet(nn.Module):
 
     Shapes: normalised ``x [B, N, F]`` -> ``[B, out_channels]`` (``[B, N - 1]`` per joint).
     The head's input is ``s_emb [B, S]``, or ``[B, N - 1, D + S]`` per joint (``[B, N - 1, D]``
-    without ``joint_context``), and its hidden
-    pre-activations are ``[B, H_j]`` or ``[B, N - 1, H_j]``.
+    without ``joint_context``), and its hidden pre-activations are ``[B, H_j]`` or
+    ``[B, N - 1, H_j]``.
     """
 
     def __init__(
