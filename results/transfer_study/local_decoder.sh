@@ -5,7 +5,8 @@
 # per_joint_local), as Centipede-4-pj / -6-pj were trained otherwise (600k steps, seed 1,
 # 16 envs, lean preset), export them as Centipede-N-pjl, then drive Centipede-6, -8, -12
 # zero-shot (results/nervenet_zero_shot/sources.sh) and their own robot. Resumable: rerun
-# after a stop. About 30 min per source on one of the two cores; run one robot per copy:
+# after a stop. 28-35 min per source in session 12, about 65 min in session 20 (this
+# machine ran slower: 12 s per update against 4.5); run one robot per copy:
 # Usage: bash results/transfer_study/local_decoder.sh [ROBOT...]   (default Centipede-6 Centipede-4)
 set -e
 cd "$(dirname "$0")/../.."
