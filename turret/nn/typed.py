@@ -2,9 +2,8 @@
 
 NerveNet keeps its weights per type (``nn.ModuleDict`` keyed by type, so that one policy
 drives any robot whose types it knows). Applying them type by type costs one small kernel
-per type per layer, and at NerveNet's sizes (64 units, a handful of nodes) PyTorch's
-per-call overhead, not arithmetic, is the time: a PPO update of a per-type loop on
-HalfCheetah made about 300 calls per propagation step of forward and backward. These
+per type per layer, and at NerveNet's sizes (64 units, a handful of nodes) much of the
+time goes to PyTorch's per-call overhead (docs/baselines.md, "Typed layers"). These
 functions stack the types' weights once per call and gather them per item, so a layer is
 one batched matmul whatever the number of types; the results are the per-type ones (up to
 float summation order).
