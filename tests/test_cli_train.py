@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import platform
 import re
 import signal
 import subprocess
@@ -14,6 +15,7 @@ from importlib import metadata
 from pathlib import Path
 
 import pytest
+import torch
 
 from turret.algos.ppo import TIME_COLUMNS
 from turret.cli import main
@@ -61,6 +63,10 @@ def test_train_writes_the_run_directory(finished_run):
     assert libraries["mujoco"] == metadata.version("mujoco")
     model = json.loads((finished_run / "model.json").read_text())
     assert model["code_version"]["libraries"] == libraries
+    # the CPU's SIMD level picks the matrix kernels, whose rounding moves one seed's numbers
+    cpu = config["code_version"]["cpu"]
+    assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert cpu["machine"] == platform.machine() and model["code_version"]["cpu"] == cpu
     with open(finished_run / "metrics.csv") as f:
         table = list(csv.DictReader(f))
     assert [int(r["global_step"]) for r in table] == [256, 512, 768]

@@ -300,6 +300,7 @@ def untrained_command(cfg: UntrainedConfig) -> None:
 def demo_command(cfg: DemoConfig) -> None:
     """The main job: TURRET transfer vs from scratch on Centipede-8, with plot and summary."""
     from turret.experiments.demo import run_demo
+    from turret.persist.provenance import cpu_info
 
     bars: dict[str, _Progress] = {}
 
@@ -318,7 +319,12 @@ def demo_command(cfg: DemoConfig) -> None:
     finally:
         for bar in bars.values():
             bar.close()
-    print(f"\n{cfg.target}, {cfg.total_timesteps:,} steps, seed {cfg.seed}")
+    cpu = cpu_info()
+    # Another CPU's matrix kernels round differently, and one seed's numbers move with them.
+    print(
+        f"\n{cfg.target}, {cfg.total_timesteps:,} steps, seed {cfg.seed}; CPU {cpu['model']} "
+        f"(PyTorch kernels {cpu['torch_capability']})"
+    )
     print(f"{'method':<28} {'jumpstart':>10} {'AUC (mean return)':>18} {'final return':>13}")
     for label, t in summary.items():
         print(

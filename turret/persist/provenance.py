@@ -1,13 +1,16 @@
-"""Provenance of a run: the code version and the versions of the libraries behind a result.
+"""Provenance of a run: the code version, the libraries and the CPU behind a result.
 
 Recorded in every ``config.json`` and checkpoint (``code_version()``), because the same
 seed gives different returns under, e.g., mujoco 4.0.1 and 4.1.0 (``constraints.txt``
-pins the tested versions).
+pins the tested versions), and on CPUs whose matrix kernels round differently: the
+demo's jumpstart is 453.7 with PyTorch's AVX2 kernels and 412.8 with
+``ATEN_CPU_CAPABILITY=default`` on the same machine (README, "How far numbers move").
 """
 
 from __future__ import annotations
 
 import functools
+import platform
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -33,10 +36,33 @@ def library_versions() -> dict[str, str | None]:
     return versions
 
 
+def cpu_info() -> dict[str, str | None]:
+    """``{"machine", "model", "torch_capability"}``: the CPU architecture, its model name
+    (from ``/proc/cpuinfo`` on Linux, else ``platform.processor()``) and the SIMD level
+    whose kernels PyTorch dispatches to (``AVX2``, ``AVX512``, ...; set by the CPU or by
+    ``ATEN_CPU_CAPABILITY``). Runs that differ here may differ in the last bits of every
+    matrix product, and a training curve of one seed drifts from there."""
+    import torch
+
+    model = None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "machine": platform.machine() or None,
+        "model": model or platform.processor() or None,
+        "torch_capability": torch.backends.cpu.get_cpu_capability(),
+    }
+
+
 @functools.cache
 def code_version() -> dict[str, Any]:
     """``{"turret": version, "git_commit": sha or None, "git_dirty": bool or None,
-    "libraries": library_versions()}``."""
+    "libraries": library_versions(), "cpu": cpu_info()}``."""
     import turret
 
     root = Path(turret.__file__).resolve().parent.parent
@@ -66,4 +92,5 @@ def code_version() -> dict[str, Any]:
         "git_commit": commit,
         "git_dirty": dirty,
         "libraries": library_versions(),
+        "cpu": cpu_info(),
     }
