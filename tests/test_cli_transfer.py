@@ -15,6 +15,7 @@ from test_transfer import SMALL, SMALL_LEAN, _save_source
 from turret.algos.ppo import TIME_COLUMNS, train
 from turret.analysis.omega import rollout_omega
 from turret.cli import main
+from turret.errors import ConfigError
 from turret.experiments.demo import DemoConfig, run_demo
 from turret.persist.config import PPOConfig, RunConfig
 from turret.transfer.config import TransferConfig
@@ -250,6 +251,26 @@ def test_demo_trains_both_and_reports(tmp_path):
     )
     stale = run_demo(dataclasses.replace(cfg, source=big))
     assert stale.summary == summary and stale.changed_sources == [big[1]]
+
+
+def test_demo_runs_take_the_sources_decoder_and_refuse_a_global_one(tmp_path):
+    from turret.experiments.demo import demo_runs
+
+    seeds = iter(range(100))
+
+    def sources(decoder, *more):
+        cfg = dataclasses.replace(SMALL, action_decoder=decoder)
+        made = (_save_source(tmp_path, "Centipede-2", cfg, seed=next(seeds)) for _ in range(2))
+        return (*made, *more)
+
+    local = demo_runs(DemoConfig(source=sources("per_joint_local"), out_dir=tmp_path / "d"))
+    (transfer_run, transfer_net), (_, scratch_net) = local.values()
+    # the scratch run is the control: the target's network, decoder included
+    assert transfer_net.target.action_decoder == scratch_net.action_decoder == "per_joint_local"
+    assert transfer_run.method == "turret-transfer"
+    for bad in (sources("global"), sources("per_joint", *sources("per_joint_local"))):
+        with pytest.raises(ConfigError, match="one per-joint action decoder"):
+            demo_runs(DemoConfig(source=bad, out_dir=tmp_path / "d"))
 
 
 _DEFAULT_WIDTHS = {"s_emb_dim": 64, "out_hidden": (64, 64)}

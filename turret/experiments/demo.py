@@ -1,7 +1,7 @@
 """``turret demo``: TURRET transfer against learning from scratch, at one small budget.
 
 Trains the target robot twice with the same seed, budget and network (the default one
-with the per-joint action decoder): with transfer from the shipped per-joint zoo sources
+with the sources' per-joint action decoder): with transfer from the shipped per-joint zoo sources
 (method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
 ``turret``), then plots both learning curves and reports jumpstart (the initial policy on
 whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning
@@ -21,6 +21,7 @@ import tyro
 
 from turret.analysis.metrics import summarize
 from turret.analysis.plots import plot_learning_curves
+from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import RunConfig
 from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
@@ -36,7 +37,7 @@ class DemoConfig:
         "Centipede-6-pj",
         "Centipede-4-pj",
     )
-    """Source policies (zoo names or run directories with the per-joint decoder); repeat the flag for several."""
+    """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
     """Transfer preset of the transfer run (see `turret transfer --help`)."""
     jumpstart_episodes: int = 8
@@ -51,9 +52,36 @@ class DemoConfig:
     """Where the two run directories, the plot and the summary go."""
 
 
+def sources_decoder(sources: tuple[str, ...]) -> str:
+    """The per-joint action decoder that all ``sources`` share, which both demo runs use
+    (the scratch run must have the transfer target's network to be its control).
+
+    Raises:
+        ConfigError: a source is not a structured policy, has the global decoder (its
+            output layer cannot act on another robot), or the sources' decoders differ.
+    """
+    from turret.algos.loading import resolve_source
+    from turret.experiments.zoo import network_config
+    from turret.persist.checkpoint import read_checkpoint_meta
+
+    decoders = {}
+    for source in sources:
+        net = network_config(read_checkpoint_meta(resolve_source(source) / "model"))
+        decoders[source] = None if net is None else net.get("action_decoder", "global")
+    kinds = set(decoders.values())
+    if len(kinds) != 1 or kinds & {None, "global"}:
+        raise ConfigError(
+            f"the demo's sources need one per-joint action decoder, got {decoders} (None: "
+            "not a `--method turret` policy); pass zoo sources such as Centipede-6-pj and "
+            "Centipede-4-pj (per_joint) or Centipede-6-pjl and Centipede-4-pjl "
+            "(per_joint_local), or policies trained with --model.action-decoder per_joint"
+        )
+    return kinds.pop()
+
+
 def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
     """``{label: (run config, model config)}`` of the demo's two runs."""
-    net = StructuredConfig(action_decoder="per_joint")
+    net = StructuredConfig(action_decoder=sources_decoder(cfg.source))
     common = {
         "env": cfg.target,
         "total_timesteps": cfg.total_timesteps,
