@@ -1,8 +1,10 @@
 """``turret demo``: TURRET transfer against learning from scratch, at one small budget.
 
 Trains the target robot twice with the same seed, budget and network (the default one
-with the sources' per-joint action decoder): with transfer from the shipped per-joint zoo sources
-(method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
+with the sources' per-joint action decoder): with transfer from per-joint zoo sources (by
+default ``Centipede-6-pjl`` and ``Centipede-4-pjl``, whose head reads each joint's own
+``h_v``: the best zero-shot sources the transfer study measured, docs/transfer_study.md;
+method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
 ``turret``), then plots both learning curves and reports jumpstart (the initial policy on
 whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning
 resumes (or skips) the runs already in ``out_dir``; if a source has been retrained since
@@ -34,8 +36,8 @@ class DemoConfig:
     target: str = "Centipede-8"
     """Target robot."""
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (
-        "Centipede-6-pj",
-        "Centipede-4-pj",
+        "Centipede-6-pjl",
+        "Centipede-4-pjl",
     )
     """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
