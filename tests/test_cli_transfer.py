@@ -253,6 +253,17 @@ def test_demo_trains_both_and_reports(tmp_path):
     assert stale.summary == summary and stale.changed_sources == [big[1]]
 
 
+def test_demo_sources_given_replace_the_shipped_pair():
+    import tyro
+
+    from turret.experiments.demo import DEFAULT_SOURCES, demo_sources
+
+    assert demo_sources(tyro.cli(DemoConfig, args=[])) == DEFAULT_SOURCES
+    # an append action would add to a non-empty default: --source must replace it
+    given = tyro.cli(DemoConfig, args=["--source", "a", "--source", "b"])
+    assert demo_sources(given) == ("a", "b")
+
+
 def test_demo_runs_take_the_sources_decoder_and_refuse_a_global_one(tmp_path):
     from turret.experiments.demo import demo_runs
 

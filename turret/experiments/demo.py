@@ -28,6 +28,9 @@ from turret.nn.structured import StructuredConfig
 from turret.persist.config import RunConfig
 from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
 
+#: The demo's sources when ``--source`` is not given: the local-head per-joint zoo entries.
+DEFAULT_SOURCES = ("Centipede-6-pjl", "Centipede-4-pjl")
+
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
@@ -35,11 +38,10 @@ class DemoConfig:
 
     target: str = "Centipede-8"
     """Target robot."""
-    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (
-        "Centipede-6-pjl",
-        "Centipede-4-pjl",
-    )
-    """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several."""
+    # Empty by default, not DEFAULT_SOURCES: an append action adds to its default, and a
+    # user's --source must replace the shipped pair.
+    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several. None given: Centipede-6-pjl and Centipede-4-pjl."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
     """Transfer preset of the transfer run (see `turret transfer --help`)."""
     jumpstart_episodes: int = 8
@@ -52,6 +54,11 @@ class DemoConfig:
     """Parallel environments per run."""
     out_dir: Path = Path("runs/demo")
     """Where the two run directories, the plot and the summary go."""
+
+
+def demo_sources(cfg: DemoConfig) -> tuple[str, ...]:
+    """The demo's sources: ``cfg.source``, or ``DEFAULT_SOURCES`` when none is given."""
+    return cfg.source or DEFAULT_SOURCES
 
 
 def sources_decoder(sources: tuple[str, ...]) -> str:
@@ -83,7 +90,8 @@ def sources_decoder(sources: tuple[str, ...]) -> str:
 
 def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
     """``{label: (run config, model config)}`` of the demo's two runs."""
-    net = StructuredConfig(action_decoder=sources_decoder(cfg.source))
+    sources = demo_sources(cfg)
+    net = StructuredConfig(action_decoder=sources_decoder(sources))
     common = {
         "env": cfg.target,
         "total_timesteps": cfg.total_timesteps,
@@ -91,7 +99,7 @@ def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
         "num_envs": cfg.num_envs,
         "jumpstart_episodes": cfg.jumpstart_episodes,
     }
-    transfer = TransferConfig(sources=cfg.source, preset=cfg.preset, target=net)
+    transfer = TransferConfig(sources=sources, preset=cfg.preset, target=net)
     runs = {}
     for label, method, model in (
         (f"TURRET transfer ({cfg.preset})", "turret-transfer", transfer),
@@ -138,7 +146,7 @@ def run_demo(
             raise TrainingStopped(result.stopped_by)
         changed += getattr(result.policy, "changed_sources", [])
     groups = {label: [run_cfg.run_dir] for label, (run_cfg, _) in runs.items()}
-    names = " + ".join(cfg.source)
+    names = " + ".join(demo_sources(cfg))
     png = plot_learning_curves(
         groups,
         cfg.out_dir / "demo_curve.png",
