@@ -214,12 +214,10 @@ def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
     with sources that all have one per-joint decoder a target left at the global one gets it
     too (lateral connections and a complete start need the sources' decoder).
     """
-    from turret.algos.loading import resolve_source
-    from turret.experiments.zoo import network_config
-    from turret.persist.checkpoint import read_checkpoint_meta
+    from turret.experiments.zoo import source_network_config
     from turret.persist.config import from_dict
 
-    saved = [network_config(read_checkpoint_meta(resolve_source(s) / "model")) for s in cfg.source]
+    saved = [source_network_config(s) for s in cfg.source]
     if not saved or any(n is None for n in saved):
         return cfg  # no source, or not a structured one: TransferConfig says so with the fix
     networks = [from_dict(StructuredConfig, n) for n in saved]
@@ -300,7 +298,7 @@ def untrained_command(cfg: UntrainedConfig) -> None:
 def demo_command(cfg: DemoConfig) -> None:
     """The main job: TURRET transfer vs from scratch on Centipede-8, with plot and summary."""
     from turret.experiments.demo import run_demo
-    from turret.persist.provenance import cpu_info
+    from turret.persist.provenance import code_version
 
     bars: dict[str, _Progress] = {}
 
@@ -319,7 +317,7 @@ def demo_command(cfg: DemoConfig) -> None:
     finally:
         for bar in bars.values():
             bar.close()
-    cpu = cpu_info()
+    cpu = code_version()["cpu"]  # as the runs recorded it
     # Another CPU's matrix kernels round differently, and one seed's numbers move with them.
     print(
         f"\n{cfg.target}, {cfg.total_timesteps:,} steps, seed {cfg.seed}; CPU {cpu['model']} "

@@ -69,13 +69,11 @@ def sources_decoder(sources: tuple[str, ...]) -> str:
         ConfigError: a source is not a structured policy, has the global decoder (its
             output layer cannot act on another robot), or the sources' decoders differ.
     """
-    from turret.algos.loading import resolve_source
-    from turret.experiments.zoo import network_config
-    from turret.persist.checkpoint import read_checkpoint_meta
+    from turret.experiments.zoo import source_network_config
 
     decoders = {}
     for source in sources:
-        net = network_config(read_checkpoint_meta(resolve_source(source) / "model"))
+        net = source_network_config(source)
         decoders[source] = None if net is None else net.get("action_decoder", "global")
     kinds = set(decoders.values())
     if len(kinds) != 1 or kinds & {None, "global"}:
