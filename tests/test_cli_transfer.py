@@ -10,13 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_transfer import SMALL, SMALL_LEAN, _save_source
+from test_transfer import SIZES, SMALL, SMALL_LEAN, _save_source
 
 from turret.algos.ppo import TIME_COLUMNS, train
 from turret.analysis.omega import rollout_omega
 from turret.cli import main
 from turret.errors import ConfigError
 from turret.experiments.demo import DemoConfig, run_demo
+from turret.experiments.zoo import list_zoo
 from turret.persist.config import PPOConfig, RunConfig
 from turret.transfer.config import TransferConfig
 
@@ -208,7 +209,18 @@ def test_robots_and_zoo_commands(capsys):
     main(["robots", "Hopper", "--dot"])
     assert capsys.readouterr().out.startswith('graph "Hopper"')
     main(["zoo"])
-    assert capsys.readouterr().out.strip()
+    lines = capsys.readouterr().out.splitlines()
+    entries = list_zoo()
+    header, rows = lines[0], lines[1 : 1 + len(entries)]
+    # one row per entry, each value in its header's column however long the names run
+    # (per_joint_local and Centipede-4-snowflake once overran fixed widths)
+    decoder_col, steps_end = header.index("decoder"), header.index("steps") + len("steps")
+    assert len(rows) == len(entries)
+    for e, row in zip(entries, rows, strict=True):
+        assert row.startswith(e["name"] + " ")
+        decoder = e.get("action_decoder") or ("global" if e.get("preset") else "-")
+        assert row[decoder_col:].split()[0] == decoder, row
+        assert row[:steps_end].endswith(f"{e['steps']:,}"), row
 
 
 def test_demo_trains_both_and_reports(tmp_path):
@@ -351,6 +363,11 @@ def test_transfer_cli_gives_the_target_its_sources_network_and_a_start_that_acts
         mine, theirs = start.distribution(obs), source.distribution(obs)
     torch.testing.assert_close(mine.mean, theirs.mean, rtol=0, atol=0)
     torch.testing.assert_close(mine.stddev, theirs.stddev, rtol=0, atol=0)
-    # --model.* options keep the target's network the user's
+    # --model.* options keep the target's network the user's...
     given = TransferCommand(env="Centipede-3", source=(src,), model=SMALL_LEAN)
     assert _target_network_from_sources(given).model == SMALL_LEAN
+    # ...but a decoder left at its preset's (lean: per_joint_local) becomes the sources' one
+    # (global here), which lateral mixing and a full start need
+    lean = StructuredConfig(preset="lean", **SIZES)
+    adopted = _target_network_from_sources(dataclasses.replace(given, model=lean)).model
+    assert adopted == dataclasses.replace(lean, action_decoder="global") == SMALL_LEAN

@@ -201,8 +201,9 @@ def test_transfer_mixes_a_per_joint_head_joint_by_joint(tmp_path, cfg):
 def test_per_joint_and_global_heads_cannot_be_mixed(tmp_path):
     src = _source(tmp_path, "Centipede-4", SMALL, 1)
     global_target = StructuredConfig(
-        hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12, 10)
-    )
+        hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12, 10),
+        action_decoder="global",
+    )  # fmt: skip
     with pytest.raises(CheckpointError, match="action decoder 'per_joint' != target's 'global'"):
         make_transfer_policy(
             _info("Centipede-5"),
@@ -256,7 +257,9 @@ def test_mix_output_mixes_the_action_means_joint_by_joint(tmp_path):
 def test_mix_output_with_the_global_decoder_needs_equal_action_counts(tmp_path):
     from turret.errors import ConfigError
 
-    glob = StructuredConfig(hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12,))
+    glob = StructuredConfig(
+        hidden=16, heads=2, readout_heads=2, s_emb_dim=8, out_hidden=(12,), action_decoder="global"
+    )
     own = _source(tmp_path, "Centipede-4", glob, 1)
     policy = make_transfer_policy(
         _info("Centipede-4"),
@@ -284,7 +287,8 @@ def test_a_per_joint_policy_is_evaluated_zero_shot_on_another_robot(tmp_path, ca
     capsys.readouterr()
     main(["eval", "--run", str(run), "--env", "Centipede-8", "--episodes", "2"])
     assert capsys.readouterr().out.startswith("Centipede-8: turret after 64 steps")
-    main([*args, "--run-dir", str(tmp_path / "global")])  # the global decoder cannot
+    # the global decoder cannot (the paper's; the lean default is per_joint_local)
+    main([*args, "--model.action-decoder", "global", "--run-dir", str(tmp_path / "global")])
     with pytest.raises(SystemExit):
         main(["eval", "--run", str(tmp_path / "global"), "--env", "Centipede-8"])
     assert "--model.action-decoder per_joint drives any robot" in capsys.readouterr().err

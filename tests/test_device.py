@@ -32,7 +32,7 @@ def test_device_is_an_execution_field_and_auto_trains_like_cpu_here(tmp_path, me
     from turret.transfer.config import TransferConfig
 
     model = (
-        TransferConfig(sources=("Centipede-4",), preset="paper")
+        TransferConfig(sources=("Centipede-4-pjl",), preset="paper")  # the default network
         if method == "turret-transfer"
         else None
     )

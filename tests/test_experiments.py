@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from turret.algos.ppo import TIME_COLUMNS
+from turret.cli import main
 from turret.errors import CheckpointError, ConfigError, UnknownEnvError
 from turret.experiments.runner import run_grid, run_state
 from turret.experiments.spec import SCALES, list_specs, load_spec, plan
@@ -64,6 +66,15 @@ def test_every_shipped_spec_plans_at_every_scale(name, tmp_path):
     assert max(r.total_steps for r in smoke) <= 256  # CI-sized
     assert min(r.total_steps for r in plan(spec, "paper", tmp_path)) >= 10_000_000
     assert {r.seed for r in plan(spec, "paper", tmp_path)} == {1, 2, 3, 4, 5}
+
+
+def test_experiment_help_names_every_shipped_spec(monkeypatch, capsys):
+    monkeypatch.setenv("COLUMNS", "1000")  # no wrapping inside a name
+    with pytest.raises(SystemExit):
+        main(["experiment", "--help"])
+    out = capsys.readouterr().out
+    unnamed = [n for n in list_specs() if not re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", out)]
+    assert unnamed == [], "add them to ExperimentConfig.name's help (turret/cli/grids.py)"
 
 
 def test_spec_fields_left_out_take_todays_defaults_not_a_saved_configs(tmp_path):

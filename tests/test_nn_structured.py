@@ -44,7 +44,8 @@ def random_tree(n: int, seed: int = 0) -> Morphology:
 def make_policy(m: Morphology, cfg: StructuredConfig | None = None, seed: int = 0) -> TurretPolicy:
     torch.manual_seed(seed)
     info = EnvInfo(m.name, (m.num_nodes, F_DIM), m.num_actuators, m)
-    return make_turret_policy(info, cfg or StructuredConfig())
+    # the global head by default: this file tests it (the per-joint ones: test_decoder.py)
+    return make_turret_policy(info, cfg or StructuredConfig(action_decoder="global"))
 
 
 def permute_graph(x: torch.Tensor, adj: torch.Tensor, perm: torch.Tensor):
@@ -298,7 +299,7 @@ def test_centipede4_network_reads_centipede12_observations():
         "Centipede-4", src_env.observation_space.shape, src_env.action_space.shape[0], m4
     )
     torch.manual_seed(0)
-    policy = make_turret_policy(info, StructuredConfig())
+    policy = make_turret_policy(info, StructuredConfig(action_decoder="global"))
     obs4 = torch.as_tensor(np.stack([src_env.reset(seed=s)[0] for s in range(8)]))
     policy.obs_normalizer.update(obs4)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-3)

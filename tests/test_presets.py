@@ -55,6 +55,7 @@ def test_default_is_lean_and_presets_fill_only_unset_fields():
     lean, paper = StructuredConfig(), StructuredConfig(preset="paper")
     assert (lean.shared_representation, lean.readout_encoder_layers) == (True, 0)
     assert (paper.shared_representation, paper.readout_encoder_layers) == (False, 2)
+    assert (lean.action_decoder, paper.action_decoder) == ("per_joint_local", "global")
     # the presets differ in exactly the fields PRESETS names
     diff = {
         f.name
@@ -95,6 +96,17 @@ def test_configs_saved_before_presets_load_as_paper():
     old_transfer = to_dict(TransferConfig(sources=("x",)))
     old_transfer["target"] = old
     assert from_dict(TransferConfig, old_transfer).target.preset == "paper"
+
+
+def test_a_lean_config_saved_before_the_decoder_option_loads_with_the_global_decoder():
+    # every network had the global head until action_decoder existed; lean's default is
+    # per_joint_local since, so a missing key must not take today's default
+    old = to_dict(StructuredConfig(action_decoder="global", num_layers=2))
+    del old["action_decoder"]
+    want = StructuredConfig(action_decoder="global", num_layers=2)
+    assert StructuredConfig.from_dict(old) == from_dict(StructuredConfig, old) == want
+    # a spec or command line that leaves it out means today's default
+    assert from_dict(StructuredConfig, old, saved=False).action_decoder == "per_joint_local"
 
 
 @pytest.mark.parametrize("name", ["Centipede-4", "Centipede-6", "Hopper", "HalfCheetah", "Ant"])
@@ -257,10 +269,15 @@ def _source(tmp_path: Path, env_id: str, preset: str, seed: int, **kw) -> str:
     return str(path)
 
 
+@pytest.mark.parametrize("decoder", ["global", "per_joint_local"])  # the presets' own ones
 @pytest.mark.parametrize("target_preset", ["lean", "paper"])
-def test_transfer_from_sources_of_either_preset(tmp_path, target_preset):
-    sources = (_source(tmp_path, "Centipede-4", "paper", 1), _source(tmp_path, "Hopper", "lean", 2))
-    cfg = TransferConfig(sources=sources, target=StructuredConfig(preset=target_preset, **SIZES))
+def test_transfer_from_sources_of_either_preset(tmp_path, target_preset, decoder):
+    sources = (
+        _source(tmp_path, "Centipede-4", "paper", 1, action_decoder=decoder),
+        _source(tmp_path, "Hopper", "lean", 2, action_decoder=decoder),
+    )
+    target = StructuredConfig(preset=target_preset, action_decoder=decoder, **SIZES)
+    cfg = TransferConfig(sources=sources, target=target)
     torch.manual_seed(0)
     policy = make_transfer_policy(_info("Centipede-6"), cfg)
     policy.set_training_progress(0.1)
@@ -320,6 +337,24 @@ def test_cli_preset_is_recorded_and_an_older_run_resumes_as_paper(tmp_path, caps
     err = capsys.readouterr().err
     assert "model.preset: 'paper' (saved) vs 'lean' (given)" in err
     assert "model.shared_representation: False (saved) vs True (given)" in err
+
+
+def test_a_lean_run_from_before_the_decoder_option_resumes_with_the_global_decoder(
+    tmp_path, capsys
+):
+    run = tmp_path / "lean"
+    main(_cli_args(run, "--model.action-decoder", "global"))
+    saved = json.loads((run / "config.json").read_text())
+    for part in (saved["model"], saved["compare"]["model"]):  # as a run from before the option
+        del part["action_decoder"]
+    (run / "config.json").write_text(json.dumps(saved))
+    before = _rows(run)
+    main(_cli_args(run, "--resume", "--model.action-decoder", "global"))
+    assert _rows(run) == before
+    with pytest.raises(SystemExit):  # today's lean default is another network
+        main(_cli_args(run, "--resume"))
+    err = capsys.readouterr().err
+    assert "model.action_decoder: 'global' (saved) vs 'per_joint_local' (given)" in err
 
 
 def test_adaptive_kl_schedule_follows_the_kl_and_resumes_exactly(tmp_path):

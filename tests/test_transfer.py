@@ -26,7 +26,8 @@ from turret.transfer.weights import (
 
 SIZES = {"hidden": 16, "heads": 2, "readout_heads": 2, "s_emb_dim": 8, "out_hidden": (12, 10)}
 SMALL = StructuredConfig(preset="paper", **SIZES)  # own G per head: the paper's layout
-SMALL_LEAN = StructuredConfig(preset="lean", **SIZES)
+# lean's representation with the paper's global head, as SMALL (lean's own is per_joint_local)
+SMALL_LEAN = StructuredConfig(preset="lean", action_decoder="global", **SIZES)
 
 
 def _info(env_id: str) -> EnvInfo:

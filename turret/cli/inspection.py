@@ -112,16 +112,26 @@ def zoo_command(cfg: ZooConfig) -> None:
     if not entries:
         print("the zoo is empty")
         return
-    print(
-        f"{'name':<21} {'env':<14} {'method':<9} {'preset':<7} {'decoder':<9} {'steps':>9} "
-        f"{'final return':>12}"
-    )
-    for e in entries:
-        decoder = e.get("action_decoder") or ("global" if e.get("preset") else "-")
-        print(
-            f"{e['name']:<21} {e['env']:<14} {e['method']:<9} {e.get('preset') or '-':<7} "
-            f"{decoder:<9} {e['steps']:>9,} {e['final_return']:>12.1f}"
+    header = ("name", "env", "method", "preset", "decoder", "steps", "final return")
+    rows = [
+        (
+            e["name"],
+            e["env"],
+            e["method"],
+            e.get("preset") or "-",
+            e.get("action_decoder") or ("global" if e.get("preset") else "-"),
+            f"{e['steps']:,}",
+            f"{e['final_return']:.1f}",
         )
+        for e in entries
+    ]
+    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
+    for row in (header, *rows):  # text left-aligned, numbers right-aligned
+        cells = [
+            c.ljust(w) if i < 5 else c.rjust(w)
+            for i, (c, w) in enumerate(zip(row, widths, strict=True))
+        ]
+        print(" ".join(cells).rstrip())
     print(
         "use one as a source: turret transfer --env TARGET --source NAME ... (method ppo: "
         "--method cat); fine-tune one: turret train --env TARGET --method METHOD --init-from NAME"

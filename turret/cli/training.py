@@ -211,8 +211,8 @@ def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
     network, so that a start copied from a source (``init_target``, ``--init-from``) acts as
     the source does: the command's default network is ``lean``, the zoo's Hopper is
     ``paper``, and a partial copy into another network starts as another policy. Otherwise,
-    with sources that all have one per-joint decoder a target left at the global one gets it
-    too (lateral connections and a complete start need the sources' decoder).
+    with sources that all have one decoder a target left at its preset's decoder gets theirs
+    (lateral connections and a complete start need the sources' decoder).
     """
     from turret.experiments.zoo import source_network_config
     from turret.persist.config import from_dict
@@ -230,7 +230,8 @@ def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
         return dataclasses.replace(cfg, model=networks[0])
     decoder = networks[0].action_decoder
     shared = all(n.action_decoder == decoder for n in networks)
-    if shared and decoder != "global" and cfg.model.action_decoder == "global":
+    preset_decoder = StructuredConfig(preset=cfg.model.preset).action_decoder
+    if shared and decoder != cfg.model.action_decoder == preset_decoder:
         print(f"the sources have {decoder} action decoders; so has the target network")
         return dataclasses.replace(
             cfg, model=dataclasses.replace(cfg.model, action_decoder=decoder)

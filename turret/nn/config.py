@@ -21,10 +21,20 @@ PRESET_NAMES = ("lean", "paper")
 #: What each preset sets; every other field keeps its own default in both. ``paper`` is
 #: SPEC §3's network exactly as it was before presets existed (the zoo's policies);
 #: ``lean`` is the project default, the measured trade-off of docs/structured_policy.md:
-#: one ``G`` for actor and critic and ``F_read``'s PMA straight on ``P``'s output.
+#: one ``G`` for actor and critic, ``F_read``'s PMA straight on ``P``'s output, and since
+#: session 22 the local per-joint head (the transfer study's best: a policy of one robot
+#: drives any other graph, and it trained faster than the other decoders on Centipede-4/6).
 PRESETS: dict[str, dict[str, object]] = {
-    "lean": {"shared_representation": True, "readout_encoder_layers": 0},
-    "paper": {"shared_representation": False, "readout_encoder_layers": 2},
+    "lean": {
+        "shared_representation": True,
+        "readout_encoder_layers": 0,
+        "action_decoder": "per_joint_local",
+    },
+    "paper": {
+        "shared_representation": False,
+        "readout_encoder_layers": 2,
+        "action_decoder": "global",
+    },
 }
 
 
@@ -66,8 +76,8 @@ class StructuredConfig:
     """Mask padded rows out of ``F_read`` (SPEC deviation); False feeds them as zero rows."""
     s_emb_dim: int = 64
     """Width of the state embedding ``s_emb``."""
-    action_decoder: Literal["global", "per_joint", "per_joint_local"] = "global"
-    """How F_out makes the action means: global (the paper: one MLP from s_emb to all A), per_joint (one MLP shared by every joint, on [its node's h_v from P, s_emb], so the network acts on any robot's graph) or per_joint_local (the same on h_v alone, as NerveNet: a joint's action sees only its K-step neighbourhood; docs/structured_policy.md)."""
+    action_decoder: Literal["global", "per_joint", "per_joint_local"] | None = None
+    """How F_out makes the action means: global (the paper: one MLP from s_emb to all A), per_joint (one MLP shared by every joint, on [its node's h_v from P, s_emb], so the network acts on any robot's graph) or per_joint_local (the same on h_v alone, as NerveNet: a joint's action sees only its K-step neighbourhood; docs/structured_policy.md). Default: from preset; lean per_joint_local, paper global."""
     out_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of ``F_out`` and of the value head (lateral mixing acts on these)."""
     activation: Activation = "tanh"
@@ -127,8 +137,12 @@ class StructuredConfig:
 
     @classmethod
     def upgrade_dict(cls, d: dict) -> dict:
-        """A saved config in today's form: one written before presets gets ``legacy_defaults``."""
-        return {**cls.legacy_defaults(), **d} if "preset" not in d else dict(d)
+        """A saved config in today's form: one written before presets gets ``legacy_defaults``;
+        one written before ``action_decoder`` existed had the global decoder, whatever its
+        preset (``lean``'s default became ``per_joint_local`` in session 22)."""
+        if "preset" not in d:
+            return {**cls.legacy_defaults(), **d}
+        return {"action_decoder": "global", **d}
 
     @classmethod
     def from_dict(cls, d: dict) -> StructuredConfig:
