@@ -69,6 +69,8 @@ VARIANTS: dict[str, tuple[str, Any, PPOConfig]] = {
         PPOConfig(),
     ),
     "turret lean (default)": ("turret", StructuredConfig(), PPOConfig()),
+    # lean's decoder is per_joint_local since session 22; the speed issue measured this one
+    "turret lean, global head": ("turret", StructuredConfig(action_decoder="global"), PPOConfig()),
     "turret lean + num_layers=2": ("turret", StructuredConfig(num_layers=2), PPOConfig()),
     "turret lean, PPO 5 epochs": ("turret", StructuredConfig(), PPOConfig(update_epochs=5)),
     "turret lean, PPO minibatch 256": (
@@ -112,11 +114,15 @@ def _cat_model(tmp: Path):
 #: The shipped sources ``--transfer`` uses, as in ``turret demo``.
 TRANSFER_SOURCES = ("Centipede-4", "Centipede-6")
 #: ``--transfer`` adds these: the transfer from the zoo's sources, with each target preset
-#: (while ``p < 1`` the frozen ``paper`` sources run too).
+#: (while ``p < 1`` the frozen ``paper`` sources run too) and the sources' global head.
 TRANSFER_VARIANTS = {
     f"turret-transfer ({preset} target)": (
         "turret-transfer",
-        TransferConfig(sources=TRANSFER_SOURCES, target=StructuredConfig(preset=preset)),
+        TransferConfig(
+            sources=TRANSFER_SOURCES,
+            preset="paper",
+            target=StructuredConfig(preset=preset, action_decoder="global"),
+        ),
         PPOConfig(),
     )
     for preset in ("lean", "paper")
