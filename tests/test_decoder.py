@@ -211,6 +211,19 @@ def test_per_joint_and_global_heads_cannot_be_mixed(tmp_path):
         )
 
 
+def test_a_global_source_and_the_default_target_name_the_decoder_and_the_fix(tmp_path):
+    # a Python user's TransferConfig keeps the default (per_joint_local) target, while the
+    # zoo's 1M-step sources have the global head: the error says which field to set
+    src = _source(tmp_path, "Centipede-4", StructuredConfig(action_decoder="global"), 1)
+    with pytest.raises(CheckpointError, match=r"'global' != target's 'per_joint_local'.*"
+                       r"TransferConfig\.target"):  # fmt: skip
+        make_transfer_policy(_info("Centipede-5"), TransferConfig(sources=(src,), preset="paper"))
+    fixed = TransferConfig(
+        sources=(src,), preset="paper", target=StructuredConfig(action_decoder="global")
+    )
+    assert not make_transfer_policy(_info("Centipede-5"), fixed).target.actor.per_joint
+
+
 def test_trains_and_reloads(tmp_path):
     cfg = RunConfig(
         env="Centipede-4", method="turret", total_timesteps=256, num_envs=2, seed=1,

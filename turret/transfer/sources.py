@@ -59,8 +59,9 @@ def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> N
         raise CheckpointError(
             f"source {name!r} cannot be mixed into the target: {'; '.join(problems)}. Train the "
             "target with the same --model.out-hidden / --model.s-emb-dim / --model.action-decoder "
-            "as the sources, or "
-            "pick sources with matching sizes."
+            "as the sources (in Python: TransferConfig.target; the default lean network has the "
+            "per_joint_local decoder, the zoo's Centipede-4/-6/Hopper/HalfCheetah/Ant the global "
+            "one), or pick sources with matching sizes."
         )
 
 
