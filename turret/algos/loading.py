@@ -15,7 +15,7 @@ from typing import Any
 from torch import nn
 
 from turret.errors import CheckpointError
-from turret.persist.checkpoint import checkpoint_paths, load_checkpoint
+from turret.persist.checkpoint import checkpoint_paths, load_checkpoint, read_checkpoint_meta
 
 #: The shipped source policies (``turret zoo``), one folder per robot.
 ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
@@ -37,6 +37,11 @@ def resolve_source(source: str) -> Path:
         f"source {source!r} is neither a run directory nor a zoo policy; pass the run "
         f"directory of a `turret train --method turret` run or one of: {', '.join(zoo) or '(none)'}."
     )
+
+
+def source_meta(source: str) -> dict[str, Any]:
+    """A source's ``model.json`` metadata (``resolve_source``'s names), without its tensors."""
+    return read_checkpoint_meta(resolve_source(source) / "model")
 
 
 def _resolve_policy_stem(path: str | os.PathLike) -> Path:

@@ -13,6 +13,7 @@ import tyro
 from turret.algos.stop import TrainingStopped, exit_status
 from turret.errors import ConfigError
 from turret.experiments.demo import DemoConfig
+from turret.nn.config import PRESETS
 from turret.nn.nervenet import NerveNetConfig, SnowflakeConfig
 from turret.nn.structured import StructuredConfig
 from turret.nn.swat import SWATConfig
@@ -230,7 +231,7 @@ def _target_network_from_sources(cfg: TransferCommand) -> TransferCommand:
         return dataclasses.replace(cfg, model=networks[0])
     decoder = networks[0].action_decoder
     shared = all(n.action_decoder == decoder for n in networks)
-    preset_decoder = StructuredConfig(preset=cfg.model.preset).action_decoder
+    preset_decoder = PRESETS[cfg.model.preset]["action_decoder"]
     if shared and decoder != cfg.model.action_decoder == preset_decoder:
         print(f"the sources have {decoder} action decoders; so has the target network")
         return dataclasses.replace(

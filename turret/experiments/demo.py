@@ -69,12 +69,10 @@ def sources_decoder(sources: tuple[str, ...]) -> str:
         ConfigError: a source is not a structured policy, has the global decoder (its
             output layer cannot act on another robot), or the sources' decoders differ.
     """
-    from turret.experiments.zoo import source_network_config
+    from turret.algos.loading import source_meta
+    from turret.experiments.zoo import network_decoder
 
-    decoders = {}
-    for source in sources:
-        net = source_network_config(source)
-        decoders[source] = None if net is None else net.get("action_decoder", "global")
+    decoders = {source: network_decoder(source_meta(source)) for source in sources}
     kinds = set(decoders.values())
     if len(kinds) != 1 or kinds & {None, "global"}:
         raise ConfigError(

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from turret.algos.loading import ZOO_DIR, resolve_source
+from turret.algos.loading import ZOO_DIR, source_meta
 from turret.analysis.metrics import final_return, read_curve
 from turret.errors import CheckpointError
 from turret.persist.config import PPOConfig, field_defaults
@@ -66,9 +66,7 @@ def network_config(meta: dict[str, Any]) -> dict[str, Any] | None:
 
 def source_network_config(source: str) -> dict[str, Any] | None:
     """``network_config`` of a source given as a zoo name or run directory."""
-    from turret.persist.checkpoint import read_checkpoint_meta
-
-    return network_config(read_checkpoint_meta(resolve_source(source) / "model"))
+    return network_config(source_meta(source))
 
 
 def network_preset(meta: dict[str, Any]) -> str | None:

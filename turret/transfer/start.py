@@ -8,9 +8,8 @@ built.
 
 from __future__ import annotations
 
-from turret.algos.loading import resolve_source
+from turret.algos.loading import source_meta
 from turret.envs.registry import resolve
-from turret.persist.checkpoint import read_checkpoint_meta
 from turret.persist.config import RunConfig
 
 
@@ -36,7 +35,7 @@ def own_robot_start(sources: tuple[str, ...], init_target: bool, run: RunConfig)
         starts = list(sources)
     else:
         return None
-    envs = [read_checkpoint_meta(resolve_source(s) / "model")["env"] for s in starts]
+    envs = [source_meta(s)["env"] for s in starts]
     target = (resolve(run.env), run.env_kwargs_dict)
     own = [(resolve(e["env_id"]), e.get("env_kwargs", {})) == target for e in envs]
     if not any(own):
