@@ -3,6 +3,8 @@
 Issue 17, session 24: the structured networks at PPO's annealed rate leave the trust
 region as their std shrinks. Usage:
     python results/turret_sources/trust_region.py RUN_DIR [RUN_DIR ...]
+trust_region.txt is its output for the runs of docs/transfer_study.md's table; the
+metrics.csv of the runs that are not committed elsewhere are copied beside this file.
 """
 
 import csv
