@@ -7,32 +7,33 @@ trust_region.txt is its output for the runs of docs/transfer_study.md's table; t
 metrics.csv of the runs that are not committed elsewhere are copied beside this file.
 """
 
-import csv
-import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from turret.analysis.metrics import RETURN_KEY, read_curve
+
 BIN = 200_000
-COLUMNS = ("charts/episodic_return", "losses/approx_kl", "losses/clipfrac", "losses/entropy")
+COLUMNS = (RETURN_KEY, "losses/approx_kl", "losses/clipfrac", "losses/entropy")
 
 
 def table(run: Path) -> str:
-    rows = list(csv.DictReader((run / "metrics.csv").open()))
-    bins: dict[int, dict[str, list[float]]] = {}
-    for row in rows:
-        b = bins.setdefault(int(row["global_step"]) // BIN, {c: [] for c in COLUMNS})
-        for c in COLUMNS:
-            v = float(row[c])
-            if not math.isnan(v):
-                b[c].append(v)
+    all_steps, _ = read_curve(run, "global_step")
+    bins = np.unique(all_steps // BIN)
+    means = []  # [column][bin]: NaN where a bin has no finite value of the column
+    for column in COLUMNS:
+        steps, values = read_curve(run, column)
+        of_bin = steps // BIN
+        means.append([values[of_bin == b].mean() if (of_bin == b).any() else np.nan for b in bins])
     lines = [
-        f"{run} ({rows[-1]['global_step']} steps)",
+        f"{run} ({int(all_steps[-1])} steps)",
         "steps       return  approx_kl  clipfrac  entropy",
     ]
-    for k, b in sorted(bins.items()):
-        m = [sum(v) / len(v) if v else float("nan") for v in b.values()]
+    for i, b in enumerate(bins):
+        m = [column[i] for column in means]
         lines.append(
-            f"{k * BIN // 1000:>4}k+ {m[0]:>10.1f} {m[1]:>10.3f} {m[2]:>9.2f} {m[3]:>8.2f}"
+            f"{int(b) * BIN // 1000:>4}k+ {m[0]:>10.1f} {m[1]:>10.3f} {m[2]:>9.2f} {m[3]:>8.2f}"
         )
     return "\n".join(lines)
 
