@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
+import logging
 
 import gymnasium as gym
 import numpy as np
@@ -53,6 +55,38 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     with open(tmp_path / "a" / "metrics.csv") as f:
         header = next(csv.reader(f))
     assert set(REQUIRED_COLUMNS) <= set(header)
+
+
+def test_target_kl_stops_an_updates_epochs_early(tmp_path):
+    # An epoch's mean approx KL is positive once the policy has moved, so a target of 1e-12
+    # ends every update after its first epoch; without a target all update_epochs run.
+    full = tiny(tmp_path / "full", total_timesteps=2 * 256)
+    early = dataclasses.replace(
+        full, run_dir=tmp_path / "early", ppo=dataclasses.replace(full.ppo, target_kl=1e-12)
+    )
+    full_rows, early_rows = train(full).metrics, train(early).metrics
+    assert [r["losses/epochs"] for r in full_rows] == [10, 10]
+    assert [r["losses/epochs"] for r in early_rows] == [1, 1]
+    # The same rollout, one epoch instead of ten: the update moves the policy less.
+    assert early_rows[0]["charts/episodic_return"] == full_rows[0]["charts/episodic_return"]
+    assert 0 < early_rows[0]["losses/approx_kl"] < full_rows[0]["losses/approx_kl"]
+
+
+def test_metrics_missing_from_an_older_csv_header_warn_once(tmp_path, caplog):
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    logger = run.open_metrics(0, 0, resuming=False, tensorboard=False)
+    logger.log({"global_step": 1, "update": 1, "a": 1.0})
+    logger.close()
+    logger = run.open_metrics(1, 1, resuming=True, tensorboard=False)  # a newer version resumes
+    with caplog.at_level(logging.WARNING):
+        for update in (2, 3, 4):
+            logger.log({"global_step": update, "update": update, "a": 2.0, "new": 3.0})
+    logger.close()
+    assert sum("not in the CSV header" in r.getMessage() for r in caplog.records) == 1
+    with open(run.metrics_path) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["update"] for r in rows] == ["1", "2", "3", "4"] and "new" not in rows[0]
 
 
 class KilledError(Exception):

@@ -294,6 +294,7 @@ def train(
                         optimizer.set_lr(lr)
                 if p.target_kl is not None and torch.stack(epoch_kl).mean() > p.target_kl:
                     break
+            epochs_done = epoch + 1  # fewer than update_epochs when --ppo.target-kl stopped it
 
             # ---- log
             pl, vl, ent, kl, clipfrac = torch.stack(stats).mean(0).tolist()
@@ -317,6 +318,7 @@ def train(
                 "losses/clipfrac": clipfrac,
                 "losses/grad_norm": gn,
                 "losses/explained_variance": explained_variance(b_values, b_returns),
+                "losses/epochs": epochs_done,
                 **(policy.training_metrics() if hasattr(policy, "training_metrics") else {}),
                 "charts/SPS": (global_step - session_step) / (now - session_start),
                 "time": progress["elapsed"] + now - session_start,

@@ -279,6 +279,7 @@ class MetricsLogger:
     def __init__(self, run: RunDir, resume_update: int, purge_after: int | None, tensorboard: bool):
         self.path = run.metrics_path
         self.columns: list[str] | None = None
+        self._warned: set[str] = set()
         if self.path.exists():
             self._truncate(resume_update)
         self._file = open(self.path, "a", newline="")  # noqa: SIM115 (closed in close())
@@ -314,12 +315,15 @@ class MetricsLogger:
         if self.columns is None:
             self.columns = list(metrics)
             self._writer.writerow(self.columns)
-        extra = set(metrics) - set(self.columns)
+        # A run resumed from an older version may log metrics its CSV header lacks: say so
+        # once per metric, not on every update.
+        extra = set(metrics) - set(self.columns) - self._warned
         if extra:
             log.warning(
                 "metrics %s are not in the CSV header and are only sent to TensorBoard",
                 sorted(extra),
             )
+            self._warned |= extra
         self._writer.writerow([_format(metrics.get(c, "")) for c in self.columns])
         self._file.flush()
         if self._tb is not None:
