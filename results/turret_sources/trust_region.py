@@ -1,4 +1,5 @@
-"""Per-200k-step means of a run's training return, approx KL and clip fraction.
+"""Per-200k-step means of a run's training return, approx KL, clip fraction and entropy,
+and its training speed (steps per second of training time) in each 200k.
 
 Issue 17, session 24: the structured networks at PPO's annealed rate leave the trust
 region as their std shrinks. Usage:
@@ -19,7 +20,7 @@ COLUMNS = (RETURN_KEY, "losses/approx_kl", "losses/clipfrac", "losses/entropy")
 
 
 def table(run: Path) -> str:
-    all_steps, _ = read_curve(run, "global_step")
+    all_steps, elapsed = read_curve(run, "time")  # training seconds, summed over sessions
     bins = np.unique(all_steps // BIN)
     means = []  # [column][bin]: NaN where a bin has no finite value of the column
     for column in COLUMNS:
@@ -28,12 +29,17 @@ def table(run: Path) -> str:
         means.append([values[of_bin == b].mean() if (of_bin == b).any() else np.nan for b in bins])
     lines = [
         f"{run} ({int(all_steps[-1])} steps)",
-        "steps       return  approx_kl  clipfrac  entropy",
+        "steps       return  approx_kl  clipfrac  entropy  steps/s",
     ]
     for i, b in enumerate(bins):
         m = [column[i] for column in means]
+        in_bin = np.flatnonzero(all_steps // BIN == b)
+        lo = max(in_bin[0] - 1, 0)  # from the bin's previous update, so one-update bins count
+        span = elapsed[in_bin[-1]] - elapsed[lo]
+        sps = (all_steps[in_bin[-1]] - all_steps[lo]) / span if span > 0 else np.nan
         lines.append(
             f"{int(b) * BIN // 1000:>4}k+ {m[0]:>10.1f} {m[1]:>10.3f} {m[2]:>9.2f} {m[3]:>8.2f}"
+            f" {sps:>8.0f}"
         )
     return "\n".join(lines)
 
