@@ -21,7 +21,8 @@ COLUMNS = (RETURN_KEY, "losses/approx_kl", "losses/clipfrac", "losses/entropy")
 
 def table(run: Path) -> str:
     all_steps, elapsed = read_curve(run, "time")  # training seconds, summed over sessions
-    bins = np.unique(all_steps // BIN)
+    bin_of_update = all_steps // BIN
+    bins = np.unique(bin_of_update)
     means = []  # [column][bin]: NaN where a bin has no finite value of the column
     for column in COLUMNS:
         steps, values = read_curve(run, column)
@@ -33,7 +34,7 @@ def table(run: Path) -> str:
     ]
     for i, b in enumerate(bins):
         m = [column[i] for column in means]
-        in_bin = np.flatnonzero(all_steps // BIN == b)
+        in_bin = np.flatnonzero(bin_of_update == b)
         lo = max(in_bin[0] - 1, 0)  # from the bin's previous update, so one-update bins count
         span = elapsed[in_bin[-1]] - elapsed[lo]
         sps = (all_steps[in_bin[-1]] - all_steps[lo]) / span if span > 0 else np.nan
