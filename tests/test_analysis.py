@@ -131,3 +131,24 @@ def test_curves_command(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["curves", "--group", f"A={a}", "--until-step", "0"])
     assert "--until-step must be positive" in capsys.readouterr().err
+
+
+def test_long_plot_titles_wrap_and_short_ones_stay(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    seen = []
+    original = matplotlib.axes.Axes.set_title
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "set_title",
+        lambda ax, label, *a, **k: (seen.append(label), original(ax, label, *a, **k))[1],
+    )
+    run = _write_run(tmp_path / "a", [1.0, 2.0])
+    long = "Centipede-8 from Centipede-6-pjl2m-tkl + Centipede-4-pjl2m-tkl vs scratch (seed 1)"
+    plot_learning_curves({"A": [run]}, tmp_path / "long.png", title=long)
+    plot_learning_curves({"A": [run]}, tmp_path / "short.png", title="Hopper")
+    # the words are all kept, on two lines of at most 70 characters (the demo's title with
+    # the 2M zoo names is 83 and ran past the figure's edge)
+    assert seen[0].replace("\n", " ") == long and seen[0].count("\n") == 1
+    assert max(len(line) for line in seen[0].split("\n")) <= 70
+    assert seen[1] == "Hopper"

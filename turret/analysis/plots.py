@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -12,6 +13,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from turret.analysis.metrics import on_grid, read_curve, truncate
+
+
+def _wrap(title: str) -> str:
+    """``title`` broken into lines that fit the 7-inch figures (long zoo names overflowed)."""
+    return "\n".join(textwrap.wrap(title, 70))
 
 
 def _save(fig: plt.Figure, out: str | Path) -> Path:
@@ -54,7 +60,7 @@ def plot_learning_curves(
         ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episodic return")
-    ax.set_title(title)
+    ax.set_title(_wrap(title))
     ax.grid(alpha=0.3)
     ax.legend()
     return _save(fig, out)
@@ -69,7 +75,7 @@ def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: 
     ax.set_ylim(0, 1)
     ax.set_xlabel("time step")
     ax.set_ylabel("omega (source weight)")
-    ax.set_title(title)
+    ax.set_title(_wrap(title))
     ax.legend(loc="upper right", fontsize=8)
     return _save(fig, out)
 

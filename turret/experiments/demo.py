@@ -2,8 +2,9 @@
 
 Trains the target robot twice with the same seed, budget and network (the default one
 with the sources' per-joint action decoder): with transfer from per-joint zoo sources (by
-default ``Centipede-6-pjl`` and ``Centipede-4-pjl``, whose head reads each joint's own
-``h_v``: the best zero-shot sources the transfer study measured, docs/transfer_study.md;
+default ``Centipede-6-pjl2m-tkl`` and ``Centipede-4-pjl2m-tkl``, whose head reads each
+joint's own ``h_v``, trained 2M steps inside PPO's trust region: the best zero-shot and
+fine-tuning sources the transfer study measured, docs/transfer_study.md;
 method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
 ``turret``), then plots both learning curves and reports jumpstart (the initial policy on
 whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning
@@ -28,8 +29,9 @@ from turret.nn.structured import StructuredConfig
 from turret.persist.config import RunConfig
 from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
 
-#: The demo's sources when ``--source`` is not given: the local-head per-joint zoo entries.
-DEFAULT_SOURCES = ("Centipede-6-pjl", "Centipede-4-pjl")
+#: The demo's sources when ``--source`` is not given: the local-head per-joint zoo entries
+#: at SPEC's 2M steps (until session 26 the 600k ``Centipede-6-pjl`` / ``Centipede-4-pjl``).
+DEFAULT_SOURCES = ("Centipede-6-pjl2m-tkl", "Centipede-4-pjl2m-tkl")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +43,7 @@ class DemoConfig:
     # Empty by default, not DEFAULT_SOURCES: an append action adds to its default, and a
     # user's --source must replace the shipped pair.
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several. None given: Centipede-6-pjl and Centipede-4-pjl."""
+    """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several. None given: Centipede-6-pjl2m-tkl and Centipede-4-pjl2m-tkl."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
     """Transfer preset of the transfer run (see `turret transfer --help`)."""
     jumpstart_episodes: int = 8
