@@ -138,11 +138,12 @@ def test_long_plot_titles_wrap_and_short_ones_stay(tmp_path, monkeypatch):
 
     seen = []
     original = matplotlib.axes.Axes.set_title
-    monkeypatch.setattr(
-        matplotlib.axes.Axes,
-        "set_title",
-        lambda ax, label, *a, **k: (seen.append(label), original(ax, label, *a, **k))[1],
-    )
+
+    def record(ax, label, *args, **kwargs):
+        seen.append(label)
+        return original(ax, label, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title", record)
     run = _write_run(tmp_path / "a", [1.0, 2.0])
     long = "Centipede-8 from Centipede-6-pjl2m-tkl + Centipede-4-pjl2m-tkl vs scratch (seed 1)"
     plot_learning_curves({"A": [run]}, tmp_path / "long.png", title=long)
