@@ -52,7 +52,7 @@ class PPOConfig:
     norm_adv: bool = True
     """Standardise advantages within each minibatch."""
     target_kl: float | None = None
-    """Stop an update's epochs early once an epoch's mean approx KL exceeds this (None: never); metrics.csv's losses/epochs counts the epochs run. 0.02 keeps the structured network (method turret) in PPO's trust region on Hopper, HalfCheetah, Ant and Centipede-6, where PPO's rate alone does not (docs/transfer_study.md)."""
+    """Stop an update's epochs early once an epoch's mean approx KL exceeds this (None: never); metrics.csv's losses/epochs counts the epochs run. 0.02 kept the structured network (method turret) in PPO's trust region in all five 2M-step sources (Hopper, HalfCheetah, Ant, Centipede-6, Centipede-4), where PPO's rate alone left it on Hopper and Centipede-6 (docs/transfer_study.md)."""
     adaptive_kl: float | None = None
     """Adapt the learning rate after every minibatch to keep its approx. KL near this value (the KL-adaptive schedule of rl_games and legged_gym: divided by 1.5 when the KL exceeds twice the value, multiplied by 1.5 below half of it, kept between learning_rate / 1000 and learning_rate); replaces --ppo.anneal-lr. Meant for fine-tuning a trained policy, whose small std makes PPO's steps large (docs/transfer_study.md). None: off."""
     adam_eps: float = 1e-5
