@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
+import json
 import os
 import re
 import signal
@@ -106,10 +108,34 @@ def test_methods_and_seeds_select_a_part_of_the_grid_and_unknown_ones_are_named(
     with pytest.raises(ConfigError, match=r"--methods: \['mlp'\] not in .* ppo, turret"):
         select(runs, ("mlp",), ())
     with pytest.raises(ConfigError, match=r"--seeds: \[7\] not in .* 1, 2"):
-        select(runs, (), (7,))
+        select(runs, (), (7,))  # the CLI plans asked seeds first (next test)
     assert select(runs, (), (), ("Hopper",)) == runs
     with pytest.raises(ConfigError, match=r"--tasks: \['Ant'\] not in .* Hopper"):
         select(runs, (), (), ("Ant",))
+
+
+def test_extra_seeds_add_runs_configured_as_the_scales_and_the_manifest_keeps_them(tmp_path):
+    from turret.experiments.runner import write_manifest
+
+    spec = load_spec(_spec(tmp_path))
+    base = plan(spec, "smoke", tmp_path)
+    more = plan(spec, "smoke", tmp_path, extra_seeds=(4, 2, 4))  # 2 is the scale's already
+    assert [r.key for r in more] == ["Hopper/ppo__s1", "Hopper/ppo__s2", "Hopper/ppo__s4"]
+    strip = {"seed": 0, "run_dir": ""}
+    assert dataclasses.replace(more[2].run, **strip) == dataclasses.replace(base[0].run, **strip)
+    assert more[2].run.seed == 4 and str(more[2].run.run_dir) == str(tmp_path / "Hopper/ppo__s4")
+    write_manifest(spec, "smoke", tmp_path, more)
+    write_manifest(spec, "smoke", tmp_path, base)  # a later call without the extra seed
+    manifest = json.loads((tmp_path / "experiment.json").read_text())
+    assert manifest["runs"] == ["Hopper/ppo__s1", "Hopper/ppo__s2", "Hopper/ppo__s4"]
+
+
+def test_experiment_seeds_beyond_the_scale_train_those_seeds(tmp_path, capsys):
+    out = tmp_path / "grid"
+    main(["experiment", str(_spec(tmp_path, steps=64)), "--out", str(out), "--seeds", "3"])
+    assert "seeds 3: beyond the scale's" in capsys.readouterr().out
+    assert sorted(p.name for p in out.glob("Hopper/ppo__s*")) == ["ppo__s3"]
+    assert json.loads((out / "Hopper/ppo__s3/config.json").read_text())["run"]["seed"] == 3
 
 
 def test_transfer_methods_get_the_tasks_sources():

@@ -35,7 +35,7 @@ class ExperimentConfig:
     methods: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """Run only this method label of the spec (repeat the flag for several; default: all): a part of a grid now, the rest later into the same --out."""
     seeds: Annotated[tuple[int, ...], tyro.conf.UseAppendAction] = ()
-    """Run only this seed of the scale (repeat the flag for several; default: all)."""
+    """Run only this seed (repeat the flag for several; default: the scale's). A seed the scale does not list adds runs with that seed, configured as its others (more seeds for a tighter CI)."""
     dry_run: bool = False
     """List the planned runs and their state (new, partial, finished) without training."""
 
@@ -47,7 +47,9 @@ def select(
     tuple is empty).
 
     Raises:
-        ConfigError: a label or seed the plan does not have (the message lists them).
+        ConfigError: a label, seed or robot the plan does not have (the message lists
+            them); ``experiment_command`` plans the asked seeds first, so there only labels
+            and robots can be unknown.
     """
     for flag, asked, known in (
         ("--methods", methods, list(dict.fromkeys(r.label for r in runs))),
@@ -78,8 +80,13 @@ def experiment_command(cfg: ExperimentConfig) -> None:
 
     spec = load_spec(cfg.name)
     out = cfg.out or Path("runs/experiments") / spec.name / cfg.scale
-    planned = plan(spec, cfg.scale, out, cfg.device)
+    planned = plan(spec, cfg.scale, out, cfg.device, extra_seeds=cfg.seeds)
     runs = select(planned, cfg.methods, cfg.seeds, cfg.tasks)
+    extra = [
+        x for x in dict.fromkeys(cfg.seeds) if x not in spec.scales[cfg.scale].get("seeds", [1])
+    ]
+    if extra:
+        print(f"seeds {', '.join(map(str, extra))}: beyond the scale's, added at its budget")
     if cfg.device is not None:
         from turret.algos.run_setup import resolve_device
 

@@ -156,9 +156,15 @@ def execute(run: PlannedRun) -> dict[str, Any]:
 
 def write_manifest(spec: ExperimentSpec, scale: str, out: Path, runs: Sequence[PlannedRun]) -> Path:
     """``OUT/experiment.json``: the spec (verbatim), scale and code version of the grid;
-    ``turret report`` reads it for labels, order and the from-scratch reference."""
+    ``turret report`` reads it for labels, order and the from-scratch reference. Its
+    ``runs`` keeps the keys an earlier call listed (extra seeds), then adds ``runs``'."""
     path = Path(out) / "experiment.json"
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        earlier = json.loads(path.read_text()).get("runs", []) if path.is_file() else []
+    except (OSError, ValueError, AttributeError):
+        earlier = []  # a damaged manifest is rewritten whole
+    keys = list(dict.fromkeys([*earlier, *(r.key for r in runs)]))
     atomic_write_json(
         path,
         {
@@ -168,7 +174,7 @@ def write_manifest(spec: ExperimentSpec, scale: str, out: Path, runs: Sequence[P
             "scratch": spec.scratch,
             "tasks": {t: list(s) for t, s in spec.tasks.items()},
             "methods": list(spec.methods),
-            "runs": [r.key for r in runs],
+            "runs": keys,
             "spec_file": spec.path.name,
             "spec": spec.path.read_text(),
             "code_version": code_version(),

@@ -27,6 +27,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -174,14 +175,20 @@ def _fill(value: Any, target: str, sources: tuple[str, ...]) -> Any:
 
 
 def plan(
-    spec: ExperimentSpec, scale: str, out: str | Path, device: str | None = None
+    spec: ExperimentSpec,
+    scale: str,
+    out: str | Path,
+    device: str | None = None,
+    extra_seeds: Sequence[int] = (),
 ) -> list[PlannedRun]:
     """Every run of ``spec`` at ``scale``, configured and checked, in a stable order: by
     task, then seed, then method, so that a grid stopped early has every method at its
     first seeds.
 
     ``device`` (``RunConfig.device``) overrides the spec's for every run; it does not
-    change which runs count as finished.
+    change which runs count as finished. ``extra_seeds`` not among the scale's seeds add
+    runs after them, configured the same (a tighter confidence interval for a comparison
+    that needs one, without editing the spec).
 
     Raises:
         ConfigError / UnknownEnvError / CheckpointError: unknown scale, method, robot,
@@ -206,6 +213,8 @@ def plan(
         resolve(target)
         for source in spec.tasks[target]:
             resolve_source(source)
+    seeds = list(s.get("seeds", [1]))
+    seeds += [x for x in dict.fromkeys(extra_seeds) if x not in seeds]
     out = Path(out)
     runs = []
     for target in tasks:
@@ -227,7 +236,7 @@ def plan(
             except (TypeError, ValueError) as e:
                 raise ConfigError(f"{spec.path} [methods.{label}] model: {e}") from e
             run_fields = _merge(s.get("run", {}), m["run"])
-            for seed in s.get("seeds", [1]):
+            for seed in seeds:
                 fields = {
                     **run_fields,
                     "env": target,
@@ -246,6 +255,5 @@ def plan(
                 except (TypeError, ValueError) as e:
                     raise ConfigError(f"{spec.path} [methods.{label}] run: {e}") from e
                 runs.append(dataclasses.replace(p, run=run_cfg))
-    seeds = list(s.get("seeds", [1]))
     runs.sort(key=lambda r: (tasks.index(r.task), seeds.index(r.seed)))  # stable: labels keep
     return runs
