@@ -131,11 +131,20 @@ def test_extra_seeds_add_runs_configured_as_the_scales_and_the_manifest_keeps_th
 
 
 def test_experiment_seeds_beyond_the_scale_train_those_seeds(tmp_path, capsys):
-    out = tmp_path / "grid"
-    main(["experiment", str(_spec(tmp_path, steps=64)), "--out", str(out), "--seeds", "3"])
+    out, path = tmp_path / "grid", tmp_path / "two.toml"
+    path.write_text(_spec(tmp_path, steps=64).read_text() + '[methods.turret]\nmethod = "turret"\n')
+    main(["experiment", str(path), "--out", str(out), "--seeds", "3", "--methods", "ppo"])
     assert "seeds 3: beyond the scale's" in capsys.readouterr().out
     assert sorted(p.name for p in out.glob("Hopper/ppo__s*")) == ["ppo__s3"]
     assert json.loads((out / "Hopper/ppo__s3/config.json").read_text())["run"]["seed"] == 3
+    manifest = json.loads((out / "experiment.json").read_text())
+    assert manifest["runs"] == [  # the grid, and of seed 3 only the run asked of it
+        "Hopper/ppo__s1",
+        "Hopper/turret__s1",
+        "Hopper/ppo__s2",
+        "Hopper/turret__s2",
+        "Hopper/ppo__s3",
+    ]
 
 
 def test_transfer_methods_get_the_tasks_sources():

@@ -102,7 +102,10 @@ def experiment_command(cfg: ExperimentConfig) -> None:
         for r in runs:
             print(f"  {states[r.key]:<8} {r.key}  ({r.run.method}, {r.total_steps:,} steps)")
         return
-    write_manifest(spec, cfg.scale, out, planned)  # the whole grid, also when a part runs
+    # The whole grid, also when a part runs; an extra seed only with the runs asked of it.
+    asked = {r.key for r in runs}
+    listed = [r for r in planned if r.seed not in extra or r.key in asked]
+    write_manifest(spec, cfg.scale, out, listed)
     bar = None
 
     def progress(g) -> None:
