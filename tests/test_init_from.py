@@ -158,3 +158,39 @@ def test_a_fine_tuned_run_resumes_exactly(tmp_path):
     # resuming loads the checkpoint (update 2) over the initialised weights
     train(_tiny_turret(tmp_path / "killed", init_from=str(src), resume=True), small)
     assert _rows(tmp_path / "killed") == _rows(tmp_path / "full")
+
+
+def test_init_std_scale_multiplies_the_started_std_and_needs_a_start(tmp_path, capsys):
+    import math
+
+    from turret.algos.run_setup import scale_start_std
+    from turret.cli import main
+
+    source, _ = load_policy(ZOO_DIR / "Centipede-6-pjl2m-tkl")
+    target = _fresh("Centipede-8", StructuredConfig(action_decoder="per_joint_local"))
+    target.initialise_from(source)
+    before = target.log_std.detach().clone()
+    note = scale_start_std(target, 0.6)
+    assert torch.allclose(target.log_std, before + math.log(0.6))
+    assert note == f"x0.6: mean std {float(before.exp().mean()) * 0.6:.3f}"
+
+    src = tmp_path / "src"
+    src.mkdir()
+    policy = _fresh("Centipede-4", StructuredConfig())  # a fresh network's std is 1
+    save_policy(
+        src / "model",
+        policy,
+        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
+    )
+    main(_cli(tmp_path / "run", "--init-from", str(src), "--init-std-scale", "0.5"))
+    report = json.loads((tmp_path / "run" / "init_from.json").read_text())
+    assert report["std_scale"] == "x0.5: mean std 0.500"
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["run"]
+    assert saved["init_std_scale"] == 0.5
+    with pytest.raises(SystemExit):
+        main(_cli(tmp_path / "no-start", "--init-std-scale", "0.5"))
+    assert "this run starts from none: add --init-from" in capsys.readouterr().err
+    assert not (tmp_path / "no-start").exists()
+    with pytest.raises(SystemExit):
+        main(_cli(tmp_path / "bad", "--init-from", str(src), "--init-std-scale", "0"))
+    assert "--init-std-scale must be positive" in capsys.readouterr().err

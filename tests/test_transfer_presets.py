@@ -89,6 +89,11 @@ def test_a_run_with_init_target_writes_init_from_json_and_an_explicit_init_from_
     train(dataclasses.replace(run, init_from=c4), cfg)
     report = json.loads((tmp_path / "explicit" / "init_from.json").read_text())
     assert report["source"] == c4
+    # --init-std-scale reaches the transfer's target network (its log-std is the start's)
+    train(dataclasses.replace(run, run_dir=tmp_path / "narrow", init_std_scale=0.5), cfg)
+    report = json.loads((tmp_path / "narrow" / "init_from.json").read_text())
+    c6_std = float(load_source(c6)[0].log_std.detach().mean().exp())  # one value for all 22 joints
+    assert report["source"] == c6 and report["std_scale"] == f"x0.5: mean std {c6_std / 2:.3f}"
 
 
 def test_the_default_preset_is_fine_tuning_from_the_nearest_source(tmp_path):
@@ -213,4 +218,8 @@ def test_every_transfer_option_of_the_command_reaches_the_config():
     # the options of the command that configure TURRET's transfer are all covered above
     from turret.cli.training import _TURRET_ONLY
 
-    assert set(_TURRET_ONLY) - {"init_from", "model"} == set(given)
+    assert set(_TURRET_ONLY) - {"init_from", "init_std_scale", "model"} == set(given)
+    from turret.cli.training import _transfer_run
+
+    run = _transfer_run(TransferCommand(env="Hopper", init_from="a", init_std_scale=0.4))
+    assert (run.init_from, run.init_std_scale) == ("a", 0.4)  # the start's options reach the run

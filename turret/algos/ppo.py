@@ -54,10 +54,11 @@ from turret.algos.run_setup import (
     resolve_device,
     restore_training_state,
     run_config_dict,
+    scale_start_std,
     training_state,
 )
 from turret.algos.stop import StopRequests
-from turret.errors import CheckpointError, TurretError
+from turret.errors import CheckpointError, ConfigError, TurretError
 from turret.persist.checkpoint import (
     atomic_write_json,
     load_checkpoint,
@@ -132,6 +133,14 @@ def train(
         init_report = initialise_policy(policy, spec, cfg.init_from) if cfg.init_from else None
         if init_report is None:  # a method that starts from a source by itself (init_target)
             init_report = getattr(policy, "init_report", None)
+        if cfg.init_std_scale != 1.0:
+            if init_report is None:
+                raise ConfigError(
+                    f"--init-std-scale {cfg.init_std_scale:g} scales the std of a start from a "
+                    "trained policy, and this run starts from none: add --init-from (or a "
+                    "transfer's init_target), or leave it at 1"
+                )
+            init_report = {**init_report, "std_scale": scale_start_std(policy, cfg.init_std_scale)}
         policy.to(device)  # before FlatAdam, which makes the parameters views of one buffer
         if cfg.compile and hasattr(policy, "compile_for_training"):
             log.info("--compile: %d networks compile on first use", policy.compile_for_training())

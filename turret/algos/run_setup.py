@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -55,6 +56,26 @@ def initialise_policy(policy: nn.Module, spec: MethodSpec, source: str) -> dict[
         "source_code_version": meta.get("code_version"),
         **report,
     }
+
+
+def scale_start_std(policy: nn.Module, scale: float) -> str:
+    """``--init-std-scale``: multiplies the std a start copied by ``scale`` (in place: adds
+    ``log(scale)`` to the log-std; a transfer's is its target network's). Returns the
+    record for ``RUN/init_from.json``.
+
+    Raises:
+        ConfigError: the policy has no log-std to scale.
+    """
+    owner = policy if hasattr(policy, "log_std") else getattr(policy, "target", None)
+    log_std = getattr(owner, "log_std", None)
+    if not isinstance(log_std, torch.Tensor):
+        raise ConfigError(
+            f"--init-std-scale: a {type(policy).__name__} has no state-independent log-std "
+            "to scale; leave it at 1"
+        )
+    with torch.no_grad():
+        log_std.add_(math.log(scale))
+    return f"x{scale:g}: mean std {float(log_std.detach().exp().mean()):.3f}"
 
 
 def training_state(

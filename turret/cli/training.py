@@ -170,6 +170,8 @@ class TransferCommand:
     """Start the target network from the source with the nearest number of actions, wherever the weights fit (as --init-from does; an explicit --init-from wins; default: from preset)."""
     own_robot_kl: float | None = None
     """KL target of PPO's adaptive learning rate when the target starts as a policy of its own robot (self-transfer, or training a policy further), whose first updates at PPO's rate wreck it; on a new robot PPO's rate stays. 0: PPO's rate there too; --ppo.adaptive-kl wins where given (default: from preset; finetune 0.01, paper 0)."""
+    init_std_scale: float = 1.0
+    """Multiply the action std the target's start copies (init_target, --init-from) by this; 1 keeps the source's (see `turret train --help`)."""
     jumpstart_episodes: int = 0
     """Before the first update, run this many whole episodes of the initial (transferred) policy and write their returns to RUN/jumpstart.json (see `turret train --help`). 0 = off."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
@@ -184,7 +186,7 @@ class TransferCommand:
 _TURRET_ONLY = (
     "preset", "weighting", "p_start", "p_ramp_fraction", "omega_temperature", "omega_distance",
     "mix_output", "lateral", "adapters", "learn_p", "init_target", "own_robot_kl", "init_from",
-    "model",
+    "init_std_scale", "model",
 )  # fmt: skip
 
 
@@ -265,7 +267,8 @@ def _transfer_run(cfg: TransferCommand) -> RunConfig:
         env=cfg.env, env_kwargs=cfg.env_kwargs, method=cfg.method,
         total_timesteps=cfg.total_timesteps,
         seed=cfg.seed, num_envs=cfg.num_envs, run_dir=cfg.run_dir, resume=cfg.resume, ppo=cfg.ppo,
-        init_from=cfg.init_from, jumpstart_episodes=cfg.jumpstart_episodes,
+        init_from=cfg.init_from, init_std_scale=cfg.init_std_scale,
+        jumpstart_episodes=cfg.jumpstart_episodes,
     )  # fmt: skip
 
 
