@@ -99,6 +99,31 @@ def test_eval_takes_a_zoo_name_and_matches_the_evaluation_by_path(capsys):
     assert "return over 1 episodes" in by_name and by_name == capsys.readouterr().out
 
 
+def test_eval_std_scale_samples_with_a_scaled_std(capsys):
+    """A vanishing std samples the mean action: --std-scale 1e-9 reproduces the
+    deterministic return, and the std it reports is the policy's times the scale."""
+    from turret.algos.loading import load_policy, resolve_source
+
+    args = ["--run", "Hopper-pjl2m-tkl", "--episodes", "2", "--seed", "3"]
+    args += ["--env-kwargs", '{"max_episode_steps": 60}']
+
+    def mean(out: str) -> float:
+        return float(re.search(r"return over 2 episodes: mean (\S+)", out).group(1))
+
+    main(["eval", *args])
+    deterministic = mean(capsys.readouterr().out)
+    main(["eval", *args, "--stochastic", "--std-scale", "1e-9"])
+    out = capsys.readouterr().out
+    assert mean(out) == pytest.approx(deterministic, abs=1e-3)
+    std = float(load_policy(resolve_source("Hopper-pjl2m-tkl"))[0].log_std.detach().exp().mean())
+    assert f"std x1e-09: mean std {std * 1e-9:.3f}" in out
+    main(["eval", *args, "--stochastic"])
+    assert abs(mean(capsys.readouterr().out) - deterministic) > 1e-3  # sampling does move it
+    with pytest.raises(SystemExit):
+        main(["eval", *args, "--std-scale", "0.5"])
+    assert "needs --stochastic" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "flags, message",
     [

@@ -24,6 +24,8 @@ class EvalConfig:
     """Seed of the evaluation envs (differs from training seeds by default)."""
     stochastic: bool = False
     """Sample actions instead of taking the distribution's mean."""
+    std_scale: float = 1.0
+    """With --stochastic: sample with the policy's std times this (what a start with `--init-std-scale` samples first; docs/transfer.md)."""
     env: str | None = None
     """Evaluate on this env instead of the one the policy was trained on."""
     env_kwargs: str | None = None
@@ -45,6 +47,15 @@ def eval_command(cfg: EvalConfig) -> None:
 
         with_kwargs = parse_env_kwargs(cfg.env_kwargs) if cfg.env_kwargs else {}
         policy = policy.for_morphology(turret.make(env_id, **with_kwargs).unwrapped.morphology)
+    if cfg.std_scale != 1.0:
+        from turret.algos.run_setup import scale_start_std
+
+        if not cfg.stochastic or not cfg.std_scale > 0:
+            raise ConfigError(
+                f"--std-scale {cfg.std_scale:g}: needs --stochastic (the mean action has no "
+                "std) and a positive value"
+            )
+        print(f"std {scale_start_std(policy, cfg.std_scale)}")
     if cfg.env_kwargs is not None:
         env_kwargs = parse_env_kwargs(cfg.env_kwargs)
     else:
