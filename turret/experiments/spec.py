@@ -174,6 +174,11 @@ def _fill(value: Any, target: str, sources: tuple[str, ...]) -> Any:
     return value
 
 
+def scale_seeds(spec: ExperimentSpec, scale: str) -> list[int]:
+    """The seeds ``spec`` lists at ``scale`` (seed 1 where it lists none)."""
+    return list(spec.scales[scale].get("seeds", [1]))
+
+
 def plan(
     spec: ExperimentSpec,
     scale: str,
@@ -213,7 +218,7 @@ def plan(
         resolve(target)
         for source in spec.tasks[target]:
             resolve_source(source)
-    seeds = list(s.get("seeds", [1]))
+    seeds = scale_seeds(spec, scale)
     seeds += [x for x in dict.fromkeys(extra_seeds) if x not in seeds]
     out = Path(out)
     runs = []
