@@ -263,6 +263,19 @@ def test_demo_trains_both_and_reports(tmp_path):
     )
     stale = run_demo(dataclasses.replace(cfg, source=big))
     assert stale.summary == summary and stale.changed_sources == [big[1]]
+    # a demo run saved by an earlier version (before new_robot_std_scale, whose missing key
+    # stands for 1) is named with the fix before anything trains, not resumed
+    path = cfg.out_dir / "turret-transfer" / "config.json"
+    saved = json.loads(path.read_text())
+    del saved["compare"]["model"]["new_robot_std_scale"]
+    path.write_text(json.dumps(saved))
+    metrics = (cfg.out_dir / "turret" / "metrics.csv").read_bytes()
+    with pytest.raises(
+        ConfigError,
+        match=r"(?s)another config.*new_robot_std_scale: 1.0 \(saved\) vs 0.6.*--out-dir",
+    ):
+        run_demo(dataclasses.replace(cfg, source=big))
+    assert (cfg.out_dir / "turret" / "metrics.csv").read_bytes() == metrics
 
 
 def test_demo_sources_given_replace_the_shipped_pair():

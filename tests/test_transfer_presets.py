@@ -184,13 +184,67 @@ def test_a_self_transfer_records_its_adaptive_rate_and_resumes(tmp_path):
         assert (rates == pytest.approx(annealed)) is anneals
 
 
-def test_a_finetune_config_saved_before_own_robot_kl_reads_as_ppos_rate():
+def test_finetune_scales_the_std_of_a_start_on_a_new_robot_only(tmp_path):
+    from turret.algos.run_setup import effective_run
+
+    scale = TRANSFER_PRESETS["finetune"]["new_robot_std_scale"]
+    assert 0 < scale < 1 and TRANSFER_PRESETS["paper"]["new_robot_std_scale"] == 1.0
+    c4, c6 = (_save_source(tmp_path, f"Centipede-{n}", PJ, seed=n) for n in (4, 6))
+    cfg = TransferConfig(sources=(c4, c6), target=PJ)
+
+    def std_scale(env, model=cfg, **kw):
+        run = _tiny_turret(tmp_path / "run", env=env, method="turret-transfer", **kw)
+        effective = effective_run(run, model)
+        assert effective_run(effective, model) == effective  # idempotent, as a resume needs
+        return effective.init_std_scale
+
+    assert std_scale("Centipede-8") == scale  # the start is Centipede-6's policy
+    assert std_scale("Centipede-6") == 1.0  # its own robot: the source's std
+    assert std_scale("Centipede-4") == 1.0
+    assert std_scale("Centipede-6", init_from=c4) == scale  # Centipede-4's policy
+    assert std_scale("Centipede-8", init_std_scale=0.4) == 0.4  # an explicit scale wins
+    assert std_scale("Centipede-6", init_std_scale=0.4) == 0.4
+    assert std_scale("Centipede-8", model=dataclasses.replace(cfg, new_robot_std_scale=1.0)) == 1
+    paper = TransferConfig(sources=(c4, c6), preset="paper", target=PJ)
+    assert std_scale("Centipede-8", model=paper) == 1.0  # the paper's target starts fresh
+    fresh = TransferConfig(sources=(c6,), preset="paper", new_robot_std_scale=0.5, target=PJ)
+    assert std_scale("Centipede-8", model=fresh) == 1.0  # nothing to scale without a start
+    with pytest.raises(ConfigError, match="new_robot_std_scale must be positive"):
+        TransferConfig(sources=("x",), new_robot_std_scale=0.0)
+
+
+def test_a_finetune_on_a_new_robot_starts_at_the_scaled_std_and_resumes(tmp_path):
+    from tests.test_presets import _rows, train_killed_and_resumed
+
+    scale = TRANSFER_PRESETS["finetune"]["new_robot_std_scale"]
+    c4, c6 = (_save_source(tmp_path, f"Centipede-{n}", PJ, seed=n) for n in (4, 6))
+    cfg = TransferConfig(sources=(c4, c6), target=PJ)
+
+    def make_run(run_dir, **kw):
+        return _tiny_turret(run_dir, env="Centipede-8", method="turret-transfer", **kw)
+
+    train_killed_and_resumed(tmp_path, make_run, cfg, kill_at=2)  # the same command resumes
+    assert _rows(tmp_path / "killed") == _rows(tmp_path / "full")
+    saved = json.loads((tmp_path / "full" / "config.json").read_text())
+    assert saved["run"]["init_std_scale"] == scale
+    assert saved["model"]["new_robot_std_scale"] == scale
+    report = json.loads((tmp_path / "full" / "init_from.json").read_text())
+    c6_std = float(load_source(c6)[0].log_std.detach().mean().exp())  # all 22 joints start at it
+    assert report["source"] == c6
+    assert report["std_scale"] == f"x{scale:g}: mean std {c6_std * scale:.3f}"
+
+
+@pytest.mark.parametrize(
+    ("field", "before"),
+    [("own_robot_kl", 0.0), ("new_robot_std_scale", 1.0)],  # PPO's rate; the source's std
+)
+def test_a_finetune_config_saved_before_a_field_reads_as_it_trained(field, before):
     old = to_dict(TransferConfig(sources=("x",)))
-    del old["own_robot_kl"]
-    assert from_dict(TransferConfig, old).own_robot_kl == 0.0
-    assert field_defaults(TransferConfig)["own_robot_kl"] == 0.0  # a resume's missing key
+    del old[field]
+    assert getattr(from_dict(TransferConfig, old), field) == before
+    assert field_defaults(TransferConfig)[field] == before  # a resume's missing key
     today = from_dict(TransferConfig, {"sources": ["x"]}, saved=False)
-    assert today.own_robot_kl == TRANSFER_PRESETS["finetune"]["own_robot_kl"]
+    assert getattr(today, field) == TRANSFER_PRESETS["finetune"][field] != before
 
 
 def test_mixing_options_without_mixing_are_refused():
@@ -209,7 +263,7 @@ def test_every_transfer_option_of_the_command_reaches_the_config():
         "preset": "paper", "weighting": "performance", "p_start": 0.3, "p_ramp_fraction": 0.2,
         "omega_temperature": 0.5, "omega_distance": "relative", "mix_output": True,
         "lateral": "additive", "adapters": True, "learn_p": True, "init_target": True,
-        "own_robot_kl": 0.02,
+        "own_robot_kl": 0.02, "new_robot_std_scale": 0.5,
     }  # fmt: skip
     model = StructuredConfig(hidden=16)
     cfg = transfer_config(TransferCommand(env="Hopper", source=("a", "b"), model=model, **given))

@@ -54,6 +54,7 @@ from turret.algos.run_setup import (
     resolve_device,
     restore_training_state,
     run_config_dict,
+    saved_config_defaults,
     scale_start_std,
     training_state,
 )
@@ -66,7 +67,7 @@ from turret.persist.checkpoint import (
     save_checkpoint,
     save_policy,
 )
-from turret.persist.config import PPOConfig, RunConfig, field_defaults, validate
+from turret.persist.config import PPOConfig, RunConfig, validate
 from turret.persist.run_dir import RunDir
 
 log = logging.getLogger(__name__)
@@ -115,6 +116,11 @@ def train(
                 "--ppo.%s %s from the %s config (see its --help)",
                 f.name.replace("_", "-"), getattr(cfg.ppo, f.name), cfg.method,
             )  # fmt: skip
+    if cfg.init_std_scale != given.init_std_scale:
+        log.info(
+            "--init-std-scale %g from the %s config: the start is a policy of another robot",
+            cfg.init_std_scale, cfg.method,
+        )  # fmt: skip
     validate(cfg)  # again: the model may have set PPO settings
     p = cfg.ppo
     torch.set_num_threads(cfg.torch_threads)
@@ -145,7 +151,7 @@ def train(
         if cfg.compile and hasattr(policy, "compile_for_training"):
             log.info("--compile: %d networks compile on first use", policy.compile_for_training())
         full_config, compare = run_config_dict(cfg, spec, model_cfg)
-        defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(model_cfg))}
+        defaults = saved_config_defaults(model_cfg)
         run = RunDir.prepare(
             cfg.resolved_run_dir, full_config, resume=cfg.resume, compare=compare, defaults=defaults
         )

@@ -4,7 +4,6 @@ checkpointed training state that lets a resumed run continue bit for bit."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import math
@@ -164,15 +163,16 @@ def build_policy(spec: MethodSpec, info: EnvInfo, model_cfg: Any) -> nn.Module:
 
 
 def effective_run(cfg: RunConfig, model_cfg: Any) -> RunConfig:
-    """The run as it trains: a model config with a ``run_ppo(run)`` method sets the PPO
-    settings (``TransferConfig``: the adaptive rate for a start on its own robot), so
-    ``config.json`` records the settings that trained. Idempotent.
+    """The run as it trains: a model config with an ``effective_run(run)`` method sets some
+    of it (``TransferConfig``: the adaptive rate for a start on its own robot, the start's
+    std scale for one on another robot), so ``config.json`` records the settings that
+    trained. Idempotent.
 
     Raises:
         ConfigError: the model's PPO settings conflict with the run's.
     """
-    run_ppo = getattr(model_cfg, "run_ppo", None)
-    return cfg if run_ppo is None else dataclasses.replace(cfg, ppo=run_ppo(cfg))
+    by_model = getattr(model_cfg, "effective_run", None)
+    return cfg if by_model is None else by_model(cfg)
 
 
 def run_config_dict(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[dict, dict]:
@@ -183,3 +183,27 @@ def run_config_dict(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[d
     compare["model"] = model
     full = {"run": run, "method": spec.name, "obs_mode": spec.obs_mode, "model": model}
     return {**full, "code_version": code_version()}, compare
+
+
+def saved_config_defaults(model_cfg: Any) -> dict:
+    """What a key missing from a saved ``config.json``'s ``compare`` stands for (a config
+    saved before the field existed), as ``RunDir.prepare`` and ``check_same_run`` read it."""
+    from turret.persist.config import field_defaults
+
+    return {"run": field_defaults(RunConfig), "model": field_defaults(type(model_cfg))}
+
+
+def check_same_run(cfg: RunConfig, model_cfg: Any, what: str, advice: str) -> None:
+    """Raises ``ConfigError`` (``what``, the differing keys, ``advice``) unless the run
+    directory's ``config.json`` holds the run ``cfg`` / ``model_cfg`` would train, as
+    ``--resume`` checks it, without building envs or networks.
+
+    Raises:
+        CheckpointError: the saved ``config.json`` is not valid JSON.
+    """
+    from turret.algos.policy import get_method
+    from turret.persist.run_dir import check_same_config
+
+    _, compare = run_config_dict(cfg, get_method(cfg.method), model_cfg)
+    config_path = cfg.resolved_run_dir / "config.json"
+    check_same_config(config_path, compare, saved_config_defaults(model_cfg), what, advice)

@@ -147,7 +147,7 @@ class TransferCommand:
     init_from: str | None = None
     """Start the target network from this trained policy's weights wherever they fit (a run directory or zoo name; e.g. one of the sources)."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
-    """Transfer preset. finetune (default): the target network starts as the source nearest in size (all its weights, per joint with per-joint sources, and its std) and trains with PPO; no lateral mixing. Measured on Centipede-{6,4} -> Centipede-8 and -> Centipede-12 (docs/transfer_study.md, 3 seeds each) it beats learning from scratch by far (on Centipede-12 it reaches scratch's 1M-step return within 14k steps), and its policies walk where a trained std alone only teaches standing; the paper's mixing did not beat scratch, and mixing after a fine-tune start collapsed. It trains at PPO's annealed rate on a new robot, and with the KL-adaptive rate (--own-robot-kl 0.01) when it starts as a policy of the target's own robot (self-transfer), whose start PPO's rate wrecks in the first updates (Hopper, Centipede-4); on Centipede-8 and -12 PPO's rate ends higher. paper: the paper's formula exactly (lateral mixing of hidden layers, p from 0 to 1 over half of training, omega = softmax(1/d^2)). The options below override the preset."""
+    """Transfer preset. finetune (default): the target network starts as the source nearest in size (all its weights, per joint with per-joint sources, and its std, scaled x0.6 when the source is another robot's: --new-robot-std-scale) and trains with PPO; no lateral mixing. Measured on Centipede-{6,4} -> Centipede-8 and -> Centipede-12 (docs/transfer_study.md, 3 seeds each) it beats learning from scratch by far (on Centipede-12 it reaches scratch's 1M-step return within 14k steps), and its policies walk where a trained std alone only teaches standing; the paper's mixing did not beat scratch, and mixing after a fine-tune start collapsed. It trains at PPO's annealed rate on a new robot, and with the KL-adaptive rate (--own-robot-kl 0.01) when it starts as a policy of the target's own robot (self-transfer), whose start PPO's rate wrecks in the first updates (Hopper, Centipede-4); on Centipede-8 and -12 PPO's rate ends higher. The source's std makes a new robot fall in its first rollouts: at x0.6 the Centipede-6 -> 8 jumpstart is 2096.7 against 1311.3 (3 and 6 seeds). paper: the paper's formula exactly (lateral mixing of hidden layers, p from 0 to 1 over half of training, omega = softmax(1/d^2)). The options below override the preset."""
     weighting: Literal["distance", "performance"] = "distance"
     """distance: TURRET's per-state omega; performance: the "w/o distance" ablation."""
     p_start: float | None = None
@@ -170,8 +170,10 @@ class TransferCommand:
     """Start the target network from the source with the nearest number of actions, wherever the weights fit (as --init-from does; an explicit --init-from wins; default: from preset)."""
     own_robot_kl: float | None = None
     """KL target of PPO's adaptive learning rate when the target starts as a policy of its own robot (self-transfer, or training a policy further), whose first updates at PPO's rate wreck it; on a new robot PPO's rate stays. 0: PPO's rate there too; --ppo.adaptive-kl wins where given (default: from preset; finetune 0.01, paper 0)."""
+    new_robot_std_scale: float | None = None
+    """Multiply the action std of the target's start by this when the start (init_target, --init-from) is a policy of another robot, whose std makes the new robot fall in its first rollouts; a start on its own robot keeps its std. 1: the source's std; --init-std-scale other than 1 wins (default: from preset; finetune 0.6, paper 1)."""
     init_std_scale: float = 1.0
-    """Multiply the action std the target's start copies (init_target, --init-from) by this; 1 keeps the source's (see `turret train --help`)."""
+    """Multiply the action std the target's start copies (init_target, --init-from) by this, on any robot; 1 leaves it to --new-robot-std-scale (see `turret train --help`)."""
     jumpstart_episodes: int = 0
     """Before the first update, run this many whole episodes of the initial (transferred) policy and write their returns to RUN/jumpstart.json (see `turret train --help`). 0 = off."""
     model: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
@@ -185,8 +187,8 @@ class TransferCommand:
 #: TransferCommand fields that configure TURRET's transfer alone (refused with --method cat).
 _TURRET_ONLY = (
     "preset", "weighting", "p_start", "p_ramp_fraction", "omega_temperature", "omega_distance",
-    "mix_output", "lateral", "adapters", "learn_p", "init_target", "own_robot_kl", "init_from",
-    "init_std_scale", "model",
+    "mix_output", "lateral", "adapters", "learn_p", "init_target", "own_robot_kl",
+    "new_robot_std_scale", "init_from", "init_std_scale", "model",
 )  # fmt: skip
 
 

@@ -109,6 +109,25 @@ def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
     return runs
 
 
+def check_resumable(runs: dict[str, tuple[RunConfig, Any]], out_dir: Path) -> None:
+    """Before any training: each of ``runs`` that ``out_dir`` already holds must be the run
+    the demo would train now (a demo run by an earlier version, whose defaults differ, is not).
+
+    Raises:
+        ConfigError: names the run, the keys that differ, and the fix.
+    """
+    from turret.algos.run_setup import check_same_run
+
+    for run_cfg, model_cfg in runs.values():
+        if run_cfg.resume:
+            check_same_run(
+                run_cfg, model_cfg,
+                f"{run_cfg.run_dir} holds a demo run with another config (another version's "
+                "defaults, or other options)",
+                f"Delete {out_dir} to run the demo afresh, or pass a new --out-dir.",
+            )  # fmt: skip
+
+
 class DemoResult(NamedTuple):
     """What ``run_demo`` returns."""
 
@@ -133,6 +152,7 @@ def run_demo(
     from turret.algos.stop import TrainingStopped
 
     runs = demo_runs(cfg)
+    check_resumable(runs, cfg.out_dir)
     changed: list[str] = []
     for label, (run_cfg, model_cfg) in runs.items():
         result = train(

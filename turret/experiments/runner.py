@@ -33,7 +33,7 @@ from turret.errors import CheckpointError, ConfigError
 from turret.experiments.spec import ExperimentSpec, PlannedRun
 from turret.persist.checkpoint import atomic_write_json
 from turret.persist.provenance import code_version
-from turret.persist.run_dir import RunLock, check_same_config
+from turret.persist.run_dir import RunLock
 
 log = logging.getLogger(__name__)
 
@@ -59,18 +59,13 @@ def run_state(run: PlannedRun) -> State:
         ConfigError: the directory holds a run with a different config.
         CheckpointError: its ``config.json`` or ``model.json`` is not valid JSON.
     """
-    from turret.algos.policy import get_method
-    from turret.algos.run_setup import run_config_dict
-    from turret.persist.config import RunConfig, field_defaults
+    from turret.algos.run_setup import check_same_run
 
     path = Path(run.run.resolved_run_dir)
-    config_path = path / "config.json"
-    if not config_path.is_file():
+    if not (path / "config.json").is_file():
         return "new"
-    _, compare = run_config_dict(run.run, get_method(run.run.method), run.model)
-    defaults = {"run": field_defaults(RunConfig), "model": field_defaults(type(run.model))}
-    check_same_config(
-        config_path, compare, defaults,
+    check_same_run(
+        run.run, run.model,
         f"{path} holds a run whose config differs from the experiment's",
         "Choose another --out, or move that run away.",
     )  # fmt: skip

@@ -8,7 +8,7 @@ from typing import Literal
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import PPOConfig, RunConfig
-from turret.transfer.start import own_robot_start
+from turret.transfer.start import own_robot_start, starts_on_new_robot
 
 #: Values of ``TransferConfig.omega_distance`` (and ``turret omega --distance``).
 OMEGA_DISTANCES = ("absolute", "relative")
@@ -28,14 +28,22 @@ _PAPER: dict[str, object] = {
     "learn_p": False,
     "init_target": False,
     "own_robot_kl": 0.0,
+    "new_robot_std_scale": 1.0,
 }
 TRANSFER_PRESETS: dict[str, dict[str, object]] = {
     "paper": _PAPER,
     # Measured best (docs/transfer_study.md): start the target as the source nearest in
     # size and train it; no lateral mixing (p = 1 from the start, the sources are not run).
     # PPO's rate, except with a start trained on the target's own robot: the KL-adaptive
-    # rate keeps it, where PPO's first updates wreck it.
-    "finetune": {**_PAPER, "p_start": 1.0, "init_target": True, "own_robot_kl": 0.01},
+    # rate keeps it, where PPO's first updates wreck it. A start from another robot samples
+    # at 0.6 of its source's std: the source's own makes a bigger robot fall.
+    "finetune": {
+        **_PAPER,
+        "p_start": 1.0,
+        "init_target": True,
+        "own_robot_kl": 0.01,
+        "new_robot_std_scale": 0.6,
+    },
 }
 #: Names of ``TransferConfig.preset``.
 TransferPreset = Literal["finetune", "paper"]
@@ -54,7 +62,7 @@ class TransferConfig:
     """Source policies: run directories of ``turret train --method turret`` or zoo names
     (``turret zoo``). Any number >= 1, of any robots."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
-    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the source nearest in size and trains, no mixing, with the KL-adaptive rate where that source is of the target's own robot) or paper (the paper's formula exactly); explicit options override it (docs/transfer.md)."""
+    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the source nearest in size and trains, no mixing, with the KL-adaptive rate where that source is of the target's own robot and at 0.6 of its std where it is another robot's) or paper (the paper's formula exactly); explicit options override it (docs/transfer.md)."""
     weighting: Literal["distance", "performance"] = "distance"
     """``distance``: TURRET's per-state omega from embedding distances. ``performance``:
     the "w/o distance" ablation, omega from each source's mean return on the target."""
@@ -85,6 +93,8 @@ class TransferConfig:
     """Start the target network from a source's weights wherever they fit (``--init-from``'s copy: G, hidden layers, per-joint output, normaliser, log-std), from the source whose robot's number of actions is nearest the target's (the first listed on a tie); RUN/init_from.json says what was copied (an extension; default: from preset)."""
     own_robot_kl: float | None = None
     """KL target of PPO's adaptive learning rate when the target starts as a policy of its own robot (the start's env id and env kwargs are the target's: self-transfer, or training a policy further); PPO's annealed rate wrecks such a start in its first updates, while on a new robot it fine-tunes faster than the adaptive rate (docs/transfer_study.md). 0: PPO's rate on the own robot too. --ppo.adaptive-kl wins where given (default: from preset)."""
+    new_robot_std_scale: float | None = None
+    """Multiply the action std of the target's start (init_target, --init-from) by this when the start is a policy of another robot: the std tuned on the source's robot makes the new robot fall in the first rollouts (Centipede-6 -> 8: jumpstart 2096.7 at x0.6 against 1311.3 at the source's std, docs/transfer_study.md). 1: the source's std; a start on its own robot always keeps it; an --init-std-scale other than 1 wins (default: from preset; finetune 0.6, paper 1)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -130,6 +140,11 @@ class TransferConfig:
             raise ConfigError(
                 f"own_robot_kl must be >= 0 (0: PPO's annealed rate), got {self.own_robot_kl}"
             )
+        if not self.new_robot_std_scale > 0:
+            raise ConfigError(
+                f"new_robot_std_scale must be positive (1: the source's std), got "
+                f"{self.new_robot_std_scale}"
+            )
         if not 0.0 <= self.p_start <= 1.0:
             raise ConfigError(f"p_start must be in [0, 1], got {self.p_start}")
         if not 0.0 <= self.p_ramp_fraction <= 1.0:
@@ -163,8 +178,26 @@ class TransferConfig:
                 "--p-start below 1"
             )
 
+    def effective_run(self, run: RunConfig) -> RunConfig:
+        """``run`` as it trains (``turret.algos.run_setup.effective_run``; idempotent): PPO's
+        settings from ``run_ppo``, and ``init_std_scale`` at ``new_robot_std_scale`` where
+        the target starts as a policy of another robot and ``run`` leaves it at 1.
+
+        Raises:
+            ConfigError: see ``run_ppo``.
+            CheckpointError: a source (or ``init_from``) has no readable checkpoint.
+        """
+        scale = run.init_std_scale
+        if (
+            scale == 1.0
+            and self.new_robot_std_scale != 1.0
+            and starts_on_new_robot(self.sources, self.init_target, run)
+        ):
+            scale = self.new_robot_std_scale
+        return dataclasses.replace(run, ppo=self.run_ppo(run), init_std_scale=scale)
+
     def run_ppo(self, run: RunConfig) -> PPOConfig:
-        """The PPO settings ``run`` trains with (``turret.algos.run_setup.effective_run``): its
+        """The PPO settings ``run`` trains with (``effective_run``): its
         own, with the adaptive rate at ``own_robot_kl`` where ``--ppo.adaptive-kl`` is not
         given and the target starts as a policy of its own robot.
 
@@ -207,7 +240,7 @@ class TransferConfig:
     @classmethod
     def upgrade_dict(cls, d: dict) -> dict:
         """A saved config in today's form (``turret.persist.config.from_dict``)."""
-        if "preset" in d:  # saved before own_robot_kl: it trained at PPO's rate
-            return {"own_robot_kl": 0.0, **d}
+        if "preset" in d:  # saved before own_robot_kl (PPO's rate) or new_robot_std_scale
+            return {"own_robot_kl": 0.0, "new_robot_std_scale": 1.0, **d}
         legacy = {k: v for k, v in cls.legacy_defaults().items() if k != "target"}
         return {**legacy, **d}
