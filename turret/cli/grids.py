@@ -76,13 +76,13 @@ def experiment_command(cfg: ExperimentConfig) -> None:
     from tqdm import tqdm
 
     from turret.experiments.runner import run_grid, run_state, write_manifest
-    from turret.experiments.spec import load_spec, plan, scale_seeds
+    from turret.experiments.spec import load_spec, plan, seeds_beyond_scale
 
     spec = load_spec(cfg.name)
     out = cfg.out or Path("runs/experiments") / spec.name / cfg.scale
     planned = plan(spec, cfg.scale, out, cfg.device, extra_seeds=cfg.seeds)
     runs = select(planned, cfg.methods, cfg.seeds, cfg.tasks)
-    extra = [x for x in dict.fromkeys(cfg.seeds) if x not in scale_seeds(spec, cfg.scale)]
+    extra = seeds_beyond_scale(spec, cfg.scale, cfg.seeds)
     if extra:
         print(f"seeds {', '.join(map(str, extra))}: beyond the scale's, added at its budget")
     if cfg.device is not None:

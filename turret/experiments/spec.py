@@ -179,6 +179,13 @@ def scale_seeds(spec: ExperimentSpec, scale: str) -> list[int]:
     return list(spec.scales[scale].get("seeds", [1]))
 
 
+def seeds_beyond_scale(spec: ExperimentSpec, scale: str, seeds: Sequence[int]) -> list[int]:
+    """Those of ``seeds`` (in order, each once) that ``scale_seeds`` does not list: the
+    extra seeds ``plan`` adds runs for."""
+    listed = scale_seeds(spec, scale)
+    return [x for x in dict.fromkeys(seeds) if x not in listed]
+
+
 def plan(
     spec: ExperimentSpec,
     scale: str,
@@ -218,8 +225,7 @@ def plan(
         resolve(target)
         for source in spec.tasks[target]:
             resolve_source(source)
-    seeds = scale_seeds(spec, scale)
-    seeds += [x for x in dict.fromkeys(extra_seeds) if x not in seeds]
+    seeds = scale_seeds(spec, scale) + seeds_beyond_scale(spec, scale, extra_seeds)
     out = Path(out)
     runs = []
     for target in tasks:

@@ -7,8 +7,8 @@ from typing import Literal
 
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
-from turret.persist.config import PPOConfig, RunConfig
-from turret.transfer.start import own_robot_start, starts_on_new_robot
+from turret.persist.config import RunConfig
+from turret.transfer.start import own_robot_start
 
 #: Values of ``TransferConfig.omega_distance`` (and ``turret omega --distance``).
 OMEGA_DISTANCES = ("absolute", "relative")
@@ -179,46 +179,34 @@ class TransferConfig:
             )
 
     def effective_run(self, run: RunConfig) -> RunConfig:
-        """``run`` as it trains (``turret.algos.run_setup.effective_run``; idempotent): PPO's
-        settings from ``run_ppo``, and ``init_std_scale`` at ``new_robot_std_scale`` where
-        the target starts as a policy of another robot and ``run`` leaves it at 1.
-
-        Raises:
-            ConfigError: see ``run_ppo``.
-            CheckpointError: a source (or ``init_from``) has no readable checkpoint.
-        """
-        scale = run.init_std_scale
-        if (
-            scale == 1.0
-            and self.new_robot_std_scale != 1.0
-            and starts_on_new_robot(self.sources, self.init_target, run)
-        ):
-            scale = self.new_robot_std_scale
-        return dataclasses.replace(run, ppo=self.run_ppo(run), init_std_scale=scale)
-
-    def run_ppo(self, run: RunConfig) -> PPOConfig:
-        """The PPO settings ``run`` trains with (``effective_run``): its
-        own, with the adaptive rate at ``own_robot_kl`` where ``--ppo.adaptive-kl`` is not
-        given and the target starts as a policy of its own robot.
+        """``run`` as it trains (``turret.algos.run_setup.effective_run``; idempotent). Where
+        the target starts as a trained policy: of its own robot, PPO's adaptive rate at
+        ``own_robot_kl`` unless ``--ppo.adaptive-kl`` is given; of another robot,
+        ``init_std_scale`` at ``new_robot_std_scale`` unless ``run`` sets one other than 1.
 
         Raises:
             ConfigError: ``--ppo.lr-warmup`` where the adaptive rate would apply.
             CheckpointError: a source (or ``init_from``) has no readable checkpoint.
         """
-        ppo = run.ppo
-        if not self.own_robot_kl or ppo.adaptive_kl is not None:
-            return ppo
+        ppo, scale = run.ppo, run.init_std_scale
+        sets_rate = bool(self.own_robot_kl) and ppo.adaptive_kl is None
+        sets_scale = scale == 1.0 and self.new_robot_std_scale != 1.0
+        has_start = bool(run.init_from or (self.init_target and self.sources))
+        if not (has_start and (sets_rate or sets_scale)):
+            return run  # nothing to set: the sources' checkpoints are not read
         start = own_robot_start(self.sources, self.init_target, run)
-        if start is None:
-            return ppo
-        if ppo.lr_warmup:
-            raise ConfigError(
-                f"--ppo.lr-warmup warms up PPO's annealed rate, but the target starts as "
-                f"{start!r}, a policy of its own robot, which trains with the KL-adaptive "
-                f"rate (--own-robot-kl {self.own_robot_kl}); add --own-robot-kl 0 to warm up "
-                "PPO's rate instead"
-            )
-        return dataclasses.replace(ppo, adaptive_kl=self.own_robot_kl)
+        if start is not None and sets_rate:
+            if ppo.lr_warmup:
+                raise ConfigError(
+                    f"--ppo.lr-warmup warms up PPO's annealed rate, but the target starts as "
+                    f"{start!r}, a policy of its own robot, which trains with the KL-adaptive "
+                    f"rate (--own-robot-kl {self.own_robot_kl}); add --own-robot-kl 0 to warm "
+                    "up PPO's rate instead"
+                )
+            ppo = dataclasses.replace(ppo, adaptive_kl=self.own_robot_kl)
+        if start is None and sets_scale:
+            scale = self.new_robot_std_scale
+        return dataclasses.replace(run, ppo=ppo, init_std_scale=scale)
 
     @classmethod
     def legacy_defaults(cls) -> dict:

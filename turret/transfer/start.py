@@ -2,8 +2,8 @@
 
 ``TransferConfig.init_target`` starts the target as the source nearest in size, and the
 ``finetune`` preset's PPO rate and start std depend on whether that start is a policy of
-the target's own robot (``TransferConfig.own_robot_kl``, ``new_robot_std_scale``); all are
-decided here, before any network is built.
+the target's own robot (``TransferConfig.own_robot_kl``, ``new_robot_std_scale``); that is
+found here, before any network is built.
 """
 
 from __future__ import annotations
@@ -42,12 +42,3 @@ def own_robot_start(sources: tuple[str, ...], init_target: bool, run: RunConfig)
         return None
     start = nearest_source([e["action_dim"] for e in envs], envs[own.index(True)]["action_dim"])
     return starts[start] if own[start] else None
-
-
-def starts_on_new_robot(sources: tuple[str, ...], init_target: bool, run: RunConfig) -> bool:
-    """Whether the target of ``run`` starts as a trained policy that is not of its own robot
-    and task (``own_robot_start`` finds none): ``run.init_from``, or with ``init_target``
-    the nearest of ``sources``. False where the target starts fresh."""
-    if not (run.init_from or (init_target and sources)):
-        return False
-    return own_robot_start(sources, init_target, run) is None
