@@ -17,7 +17,7 @@ class ExperimentConfig:
     """``turret experiment NAME --scale smoke|local|paper [--backend local|ray]``."""
 
     name: tyro.conf.Positional[str]
-    """Experiment: the paper's size-transfer, morphology-transfer, ablations, many-sources, large-agents; the project's baselines, baseline-sources, baseline-finetune, cat-transfer, transfer-controls, transfer-study, transfer-study-c12, turret-sources (turret/experiments/specs/NAME.toml, docs/experiments.md); or the path of a spec .toml."""
+    """Experiment: the paper's size-transfer, morphology-transfer, ablations, many-sources, large-agents; the project's baselines, baseline-sources, baseline-finetune, cat-transfer, transfer-controls, transfer-study, transfer-study-c12, morphology-study, turret-sources (turret/experiments/specs/NAME.toml, docs/experiments.md); or the path of a spec .toml."""
     scale: Literal["smoke", "local", "paper"] = "smoke"
     """smoke: minutes (CI-sized); local: fits this machine (hours to days); paper: the paper's protocol (5 seeds x 10M steps; a cluster)."""
     backend: Literal["local", "ray"] = "local"
