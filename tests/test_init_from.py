@@ -194,3 +194,54 @@ def test_init_std_scale_multiplies_the_started_std_and_needs_a_start(tmp_path, c
     with pytest.raises(SystemExit):
         main(_cli(tmp_path / "bad", "--init-from", str(src), "--init-std-scale", "0"))
     assert "--init-std-scale must be positive" in capsys.readouterr().err
+
+
+def test_init_parts_G_copies_the_representation_and_leaves_both_heads_fresh():
+    """Walker2d from Hopper with ``--init-parts G``: the same ``s_emb`` as the source on the
+    target's graph, the heads exactly as a fresh network made them, the source's mean std."""
+    cfg = StructuredConfig(action_decoder="per_joint_local")
+    source = _fresh("Hopper", cfg, seed=1)
+    source.obs_normalizer.update(torch.randn(40, *_info("Hopper").obs_shape) * 3)
+    with torch.no_grad():
+        source.log_std.fill_(-1.2)
+    target = _fresh("Walker2d", cfg, seed=2)
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    report = target.initialise_from(source, parts="G")
+    assert report["parts"] == "G"
+    heads = {k for k in before if k.startswith(("actor.F_out.", "critic.F_out."))}
+    assert heads and set(report["fresh"]) == heads
+    for key in heads:
+        assert torch.equal(target.state_dict()[key], before[key]), key
+    assert set(report["copied"]) == set(before) - heads
+    obs = torch.randn(3, *_info("Walker2d").obs_shape)
+    adj = adjacency_tensor(_info("Walker2d").morphology)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            target.embed(target.normalize(obs)), source.embed(source.normalize(obs), adjacency=adj)
+        )
+    torch.testing.assert_close(target.log_std, torch.full((6,), -1.2))
+    # "all" on the same pair copies the per-joint heads too
+    assert _fresh("Walker2d", cfg, seed=2).initialise_from(source)["fresh"] == []
+    with pytest.raises(ValueError, match="parts must be one of"):
+        target.initialise_from(source, parts="heads")
+
+
+def test_cli_init_parts_is_recorded_and_needs_a_structured_start(tmp_path, capsys):
+    from turret.cli import main
+
+    src = tmp_path / "src"
+    src.mkdir()
+    policy = _fresh("Centipede-4", StructuredConfig())
+    save_policy(
+        src / "model",
+        policy,
+        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
+    )
+    main(_cli(tmp_path / "run", "--init-from", str(src), "--init-parts", "G"))
+    report = json.loads((tmp_path / "run" / "init_from.json").read_text())
+    assert report["parts"] == "G" and "actor.F_out.layers.0.weight" in report["fresh"]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["run"]["init_parts"] == "G"
+    with pytest.raises(SystemExit):
+        main(_cli(tmp_path / "no-start", "--init-parts", "G"))
+    assert "this run starts from none: add --init-from" in capsys.readouterr().err
+    assert not (tmp_path / "no-start").exists()

@@ -136,7 +136,11 @@ def train(
         policy = build_policy(spec, info, model_cfg)
         # --init-from before the run directory exists: a bad source creates nothing. When a
         # checkpoint is resumed below, it overrides these weights.
-        init_report = initialise_policy(policy, spec, cfg.init_from) if cfg.init_from else None
+        init_report = (
+            initialise_policy(policy, spec, cfg.init_from, cfg.init_parts)
+            if cfg.init_from
+            else None
+        )
         if init_report is None:  # a method that starts from a source by itself (init_target)
             init_report = getattr(policy, "init_report", None)
         if cfg.init_std_scale != 1.0:

@@ -24,8 +24,11 @@ from turret.persist.provenance import code_version
 log = logging.getLogger(__name__)
 
 
-def initialise_policy(policy: nn.Module, spec: MethodSpec, source: str) -> dict[str, Any]:
-    """``--init-from``: the policy starts from ``source``'s weights where they fit.
+def initialise_policy(
+    policy: nn.Module, spec: MethodSpec, source: str, parts: str = "all"
+) -> dict[str, Any]:
+    """``--init-from``: the policy starts from ``source``'s weights where they fit (with
+    ``parts="G"``, ``--init-parts G``: only its representation models and normaliser).
 
     Returns:
         What ``RUN/init_from.json`` holds: the copy report and the source's provenance.
@@ -41,8 +44,17 @@ def initialise_policy(policy: nn.Module, spec: MethodSpec, source: str) -> dict[
             f"--init-from: method {spec.name!r} cannot start from another policy's weights; "
             "use --method turret (the baselines add their own)."
         )
+    if parts != "all" and spec.name != "turret":
+        raise ConfigError(
+            f"--init-parts {parts}: only the structured network (--method turret) has a "
+            f"representation G to start alone; method {spec.name!r} takes --init-parts all"
+        )
     source_policy, meta = load_policy(resolve_source(source))
-    report = policy.initialise_from(source_policy)
+    report = (
+        policy.initialise_from(source_policy, parts=parts)
+        if parts != "all"
+        else policy.initialise_from(source_policy)
+    )
     log.info(
         "initialised from %s: %d tensors copied, %d fresh", source, len(report["copied"]),
         len(report["fresh"]),

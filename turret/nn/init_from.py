@@ -15,6 +15,11 @@ weight of the target whose role exists in the source is copied:
 - ``log_std`` by joint: copied when the action counts match, otherwise every joint gets the
   source's mean log-std (a source that settled near std 0.27 should not restart at 1).
 
+With ``parts="G"`` (``--init-parts G``) only ``G``, the normaliser and ``log_std`` are
+copied and both heads (``F_out``, the value head) start fresh: the study's question whether
+a source's representation helps a robot of another body plan when its head's actions do
+not (docs/transfer_study.md).
+
 Everything else (a shape that differs) stays freshly initialised. The report lists both;
 ``train`` writes it, with the source's provenance, to ``RUN/init_from.json``. Nothing
 matching, or a source that is not a structured policy, is an error.
@@ -44,12 +49,21 @@ def _source_tensor(source_state: dict, key: str, shared: bool) -> torch.Tensor |
     return None
 
 
-def initialise_from(target: nn.Module, source: Any) -> dict[str, Any]:
+#: ``parts`` of ``initialise_from``: which weights may be copied (``log_std`` always is).
+INIT_PARTS = {
+    "all": None,  # every weight whose role exists in the source
+    "G": ("obs_normalizer.", "actor.G.", "critic.G."),  # the representation; fresh heads
+}
+
+
+def initialise_from(target: nn.Module, source: Any, parts: str = "all") -> dict[str, Any]:
     """Copies ``source``'s weights into ``target`` where they fit; returns the report.
 
     Args:
         target: The ``TurretPolicy`` to initialise (in place).
         source: A ``TurretPolicy``, or a transfer run's policy (its ``target`` is used).
+        parts: A key of ``INIT_PARTS``: ``"all"``, or ``"G"`` for the representation
+            models and the normaliser only (both heads stay fresh).
 
     Returns:
         ``{"copied": [keys], "fresh": [keys], "log_std": how it was set}``.
@@ -57,6 +71,9 @@ def initialise_from(target: nn.Module, source: Any) -> dict[str, Any]:
     Raises:
         CheckpointError: the source is not a structured policy, or no weight fits.
     """
+    if parts not in INIT_PARTS:
+        raise ValueError(f"parts must be one of {sorted(INIT_PARTS)}, got {parts!r}")
+    allowed = INIT_PARTS[parts]
     if not _is_structured(source):
         source = getattr(source, "target", source)  # a transfer run's target network
     if not _is_structured(source):
@@ -72,6 +89,8 @@ def initialise_from(target: nn.Module, source: Any) -> dict[str, Any]:
         if key == "log_std":
             continue
         src = _source_tensor(src_state, key, shared)
+        if allowed is not None and not key.startswith(allowed):
+            src = None  # left out by ``parts``
         if src is not None and src.shape == value.shape:
             state[key] = src.detach().clone().to(value.dtype)
             copied.append(key)
@@ -92,4 +111,4 @@ def initialise_from(target: nn.Module, source: Any) -> dict[str, Any]:
         how = f"source mean {float(src_std.mean()):.3f} for every joint ({src_std.numel()} -> {target.log_std.numel()} actions)"
     copied.append("log_std")
     target.load_state_dict(state)
-    return {"copied": copied, "fresh": fresh, "log_std": how}
+    return {"copied": copied, "fresh": fresh, "log_std": how, "parts": parts}

@@ -128,11 +128,12 @@ class TurretPolicy(nn.Module):
             m.compile()
         return len(models)
 
-    def initialise_from(self, source: nn.Module) -> dict:
-        """``--init-from``: copies ``source``'s weights where they fit (``turret.nn.init_from``)."""
+    def initialise_from(self, source: nn.Module, parts: str = "all") -> dict:
+        """``--init-from``: copies ``source``'s weights where they fit (``turret.nn.init_from``;
+        ``parts="G"``: only the representation models and the normaliser)."""
         from turret.nn.init_from import initialise_from
 
-        return initialise_from(self, source)
+        return initialise_from(self, source, parts)
 
     @property
     def shared_representation(self) -> bool:

@@ -91,6 +91,8 @@ class RunConfig:
     """Continue the run in --run-dir from its last checkpoint."""
     init_from: str | None = None
     """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md). On the source's own robot add --ppo.adaptive-kl 0.01: at PPO's usual rate the first updates wreck a trained policy (docs/transfer_study.md); `turret transfer`'s default preset does so by itself (--own-robot-kl)."""
+    init_parts: Literal["all", "G"] = "all"
+    """What --init-from copies: all (every weight whose role exists in the source) or G (the structured network's representation models, normaliser and log-std; both heads start fresh: a source's actions may not suit a robot of another body plan, docs/transfer_study.md). Needs --init-from and --method turret."""
     init_std_scale: float = 1.0
     """Multiply the action std that a start from a trained policy copies (--init-from, or a transfer's init_target) by this; 1 keeps the source's. Below 1 the first rollouts sample nearer the source's mean action: a std tuned on the source's robot makes a bigger robot fall (docs/transfer_study.md). Needs a start."""
     checkpoint_every: int = 10
@@ -191,6 +193,11 @@ def validate(cfg: RunConfig) -> None:
     if not cfg.init_std_scale > 0:
         raise ConfigError(
             f"--init-std-scale must be positive (1 = the source's std), got {cfg.init_std_scale}"
+        )
+    if cfg.init_parts != "all" and not cfg.init_from:
+        raise ConfigError(
+            f"--init-parts {cfg.init_parts} says what --init-from copies, and this run starts "
+            "from none: add --init-from, or leave --init-parts at all"
         )
     if cfg.jumpstart_episodes < 0:
         raise ConfigError(
