@@ -177,6 +177,46 @@ def test_a_spec_with_an_unknown_name_fails_before_any_run(tmp_path, kwargs, erro
     assert not out.exists()
 
 
+def test_steps_factor_trains_one_method_longer_at_every_scale(tmp_path):
+    path = tmp_path / "two.toml"
+    path.write_text(
+        _spec(tmp_path).read_text() + '[methods.long]\nmethod = "ppo"\nsteps_factor = 1.5\n'
+    )
+    budgets = {r.label: r.run.total_timesteps for r in plan(load_spec(path), "smoke", tmp_path)}
+    assert budgets == {"ppo": 6 * 64, "long": 9 * 64}
+    for bad in ("0", "-1", '"2"', "true"):
+        path.write_text(
+            _spec(tmp_path).read_text() + f'[methods.long]\nmethod = "ppo"\nsteps_factor = {bad}\n'
+        )
+        with pytest.raises(ConfigError, match="steps_factor must be a positive number"):
+            load_spec(path)
+    path.write_text(
+        _spec(tmp_path).read_text()
+        + '[methods.long]\nmethod = "ppo"\nrun = { total_timesteps = 999 }\n'
+    )
+    with pytest.raises(ConfigError, match="give the method steps_factor"):
+        load_spec(path)
+
+
+def test_the_3m_source_spec_arm_is_the_zoo_entrys_run():
+    """``turret-sources``' ``turret-tkl-3m`` at the local scale plans exactly the run that made
+    the zoo's ``Centipede-4-pjl3m-tkl`` (its model.json's config and training settings)."""
+    from turret.experiments.zoo import ZOO_DIR
+
+    (run,) = [
+        r
+        for r in plan(load_spec("turret-sources"), "local", "out")
+        if r.key == "Centipede-4/turret-tkl-3m__s1"
+    ]
+    zoo = json.loads((ZOO_DIR / "Centipede-4-pjl3m-tkl" / "zoo.json").read_text())
+    assert run.run.total_timesteps == zoo["planned_steps"] == 3_000_000
+    flags = zoo["command"].split()
+    assert f"--num-envs {run.run.num_envs}" in zoo["command"]
+    assert flags[flags.index("--ppo.target-kl") + 1] == str(run.run.ppo.target_kl)
+    assert flags[flags.index("--model.action-decoder") + 1] == run.model.action_decoder
+    assert flags[flags.index("--model.preset") + 1] == run.model.preset
+
+
 def test_a_misspelt_key_or_scale_is_named(tmp_path):
     path = _spec(tmp_path)
     path.write_text(path.read_text().replace("seeds =", "sedes ="))

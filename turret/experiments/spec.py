@@ -5,7 +5,9 @@ A spec is one TOML file in ``turret/experiments/specs/`` (or any path). It names
 * ``tasks``: each a target robot with the sources a transfer method draws on;
 * ``methods``: labelled method variants, each ``method`` (a registered training method)
   plus ``model`` (fields of that method's config; a transfer method's ``sources`` default
-  to the task's) and ``run`` (``RunConfig`` fields, e.g. ``ppo``);
+  to the task's), ``run`` (``RunConfig`` fields, e.g. ``ppo``) and optionally
+  ``steps_factor`` (this method trains for that multiple of each scale's budget: a longer
+  source next to the others, at every scale);
 * ``scales``: ``smoke`` (CI-sized), ``local`` (this machine) and ``paper`` (the paper's
   protocol), each with a budget, seeds, and optionally a subset of tasks and methods and
   ``run`` overrides;
@@ -76,7 +78,7 @@ class ExperimentSpec:
     tasks: dict[str, tuple[str, ...]]
     """``{target: sources}``, in the file's order."""
     methods: dict[str, dict[str, Any]]
-    """``{label: {"method": str, "model": dict, "run": dict}}``."""
+    """``{label: {"method": str, "model": dict, "run": dict, "steps_factor": float}}``."""
     scales: dict[str, dict[str, Any]]
     scratch: str | None
     path: Path
@@ -119,15 +121,27 @@ def load_spec(name_or_path: str | Path) -> ExperimentSpec:
         tasks[t["target"]] = tuple(t.get("sources", ()))
     methods = {}
     for label, m in data.get("methods", {}).items():
-        _check_keys(m, {"method", "model", "run"}, f"{where} [methods.{label}]")
+        _check_keys(m, {"method", "model", "run", "steps_factor"}, f"{where} [methods.{label}]")
         if "method" not in m:
             raise ConfigError(
                 f"{where} [methods.{label}]: give the training method, e.g. method = 'ppo'"
+            )
+        if "total_timesteps" in m.get("run", {}):
+            raise ConfigError(
+                f"{where} [methods.{label}]: the budget is the scale's total_timesteps; give "
+                "the method steps_factor (e.g. 1.5) to train it longer at every scale"
+            )
+        factor = m.get("steps_factor", 1.0)
+        if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not factor > 0:
+            raise ConfigError(
+                f"{where} [methods.{label}]: steps_factor must be a positive number (1.5: "
+                f"1.5 times each scale's total_timesteps), got {factor!r}"
             )
         methods[label] = {
             "method": m["method"],
             "model": m.get("model", {}),
             "run": m.get("run", {}),
+            "steps_factor": float(factor),
         }
     scales = data.get("scales", {})
     for scale, s in scales.items():
@@ -247,13 +261,15 @@ def plan(
             except (TypeError, ValueError) as e:
                 raise ConfigError(f"{spec.path} [methods.{label}] model: {e}") from e
             run_fields = _merge(s.get("run", {}), m["run"])
+            budget = s.get("total_timesteps", RunConfig.total_timesteps)
+            budget = max(1, round(budget * m.get("steps_factor", 1.0)))
             for seed in seeds:
                 fields = {
                     **run_fields,
                     "env": target,
                     "method": m["method"],
                     "seed": seed,
-                    "total_timesteps": s.get("total_timesteps", RunConfig.total_timesteps),
+                    "total_timesteps": budget,
                     **({"device": device} if device is not None else {}),
                 }
                 p = PlannedRun(target, label, seed, None, model_cfg)  # type: ignore[arg-type]
