@@ -10,10 +10,11 @@ import torch
 import turret
 from turret.algos.loading import load_policy
 from turret.algos.policy import EnvInfo
-from turret.errors import CheckpointError
+from turret.errors import CheckpointError, ConfigError
 from turret.experiments.zoo import ZOO_DIR
 from turret.nn.structured import StructuredConfig, adjacency_tensor, make_turret_policy
 from turret.persist.checkpoint import policy_meta, save_policy
+from turret.persist.config import RunConfig, validate
 
 
 def _info(env_id: str) -> EnvInfo:
@@ -245,3 +246,16 @@ def test_cli_init_parts_is_recorded_and_needs_a_structured_start(tmp_path, capsy
         main(_cli(tmp_path / "no-start", "--init-parts", "G"))
     assert "this run starts from none: add --init-from" in capsys.readouterr().err
     assert not (tmp_path / "no-start").exists()
+    with pytest.raises(ConfigError, match="--init-parts must be all or G, got 'heads'"):
+        validate(RunConfig(init_from=str(src), init_parts="heads"))  # a spec's typo
+
+
+def test_init_parts_G_on_a_baseline_names_the_method():
+    import types
+
+    from turret.algos.policy import get_method
+    from turret.algos.run_setup import initialise_policy
+
+    nervenet_like = types.SimpleNamespace(initialise_from=lambda source: {})
+    with pytest.raises(ConfigError, match=r"only the structured network .* 'nervenet' takes"):
+        initialise_policy(nervenet_like, get_method("nervenet"), "Hopper", parts="G")

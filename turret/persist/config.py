@@ -194,6 +194,8 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(
             f"--init-std-scale must be positive (1 = the source's std), got {cfg.init_std_scale}"
         )
+    if cfg.init_parts not in ("all", "G"):
+        raise ConfigError(f"--init-parts must be all or G, got {cfg.init_parts!r}")
     if cfg.init_parts != "all" and not cfg.init_from:
         raise ConfigError(
             f"--init-parts {cfg.init_parts} says what --init-from copies, and this run starts "
