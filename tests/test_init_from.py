@@ -103,17 +103,22 @@ def _cli(run_dir, *extra):
             "--ppo.update-epochs", "1", "--run-dir", str(run_dir), *extra]  # fmt: skip
 
 
+def _saved_source(tmp_path):
+    """A fresh default structured Centipede-4 policy saved as ``tmp_path/src``."""
+    src = tmp_path / "src"
+    src.mkdir()
+    save_policy(
+        src / "model",
+        _fresh("Centipede-4", StructuredConfig()),
+        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
+    )
+    return src
+
+
 def test_cli_init_from_writes_its_report_and_refuses_the_mlp(tmp_path, capsys):
     from turret.cli import main
 
-    src = tmp_path / "src"
-    src.mkdir()
-    policy = _fresh("Centipede-4", StructuredConfig())
-    save_policy(
-        src / "model",
-        policy,
-        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
-    )
+    src = _saved_source(tmp_path)
     main(_cli(tmp_path / "run", "--init-from", str(src)))
     report = json.loads((tmp_path / "run" / "init_from.json").read_text())
     assert report["source"] == str(src) and report["source_env"] == "Centipede-4"
@@ -175,14 +180,7 @@ def test_init_std_scale_multiplies_the_started_std_and_needs_a_start(tmp_path, c
     assert torch.allclose(target.log_std, before + math.log(0.6))
     assert note == f"x0.6: mean std {float(before.exp().mean()) * 0.6:.3f}"
 
-    src = tmp_path / "src"
-    src.mkdir()
-    policy = _fresh("Centipede-4", StructuredConfig())  # a fresh network's std is 1
-    save_policy(
-        src / "model",
-        policy,
-        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
-    )
+    src = _saved_source(tmp_path)  # a fresh network's std is 1
     main(_cli(tmp_path / "run", "--init-from", str(src), "--init-std-scale", "0.5"))
     report = json.loads((tmp_path / "run" / "init_from.json").read_text())
     assert report["std_scale"] == "x0.5: mean std 0.500"
@@ -230,14 +228,7 @@ def test_init_parts_G_copies_the_representation_and_leaves_both_heads_fresh():
 def test_cli_init_parts_is_recorded_and_needs_a_structured_start(tmp_path, capsys):
     from turret.cli import main
 
-    src = tmp_path / "src"
-    src.mkdir()
-    policy = _fresh("Centipede-4", StructuredConfig())
-    save_policy(
-        src / "model",
-        policy,
-        policy_meta("turret", StructuredConfig(), _info("Centipede-4"), "graph"),
-    )
+    src = _saved_source(tmp_path)
     main(_cli(tmp_path / "run", "--init-from", str(src), "--init-parts", "G"))
     report = json.loads((tmp_path / "run" / "init_from.json").read_text())
     assert report["parts"] == "G" and "actor.F_out.layers.0.weight" in report["fresh"]
