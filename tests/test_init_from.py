@@ -225,7 +225,7 @@ def test_init_parts_G_copies_the_representation_and_leaves_both_heads_fresh():
         target.initialise_from(source, parts="heads")
 
 
-def test_cli_init_parts_is_recorded_and_needs_a_structured_start(tmp_path, capsys):
+def test_cli_init_parts_is_recorded_and_needs_a_start(tmp_path, capsys):
     from turret.cli import main
 
     src = _saved_source(tmp_path)
