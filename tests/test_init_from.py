@@ -250,3 +250,12 @@ def test_init_parts_G_on_a_baseline_names_the_method():
     nervenet_like = types.SimpleNamespace(initialise_from=lambda source: {})
     with pytest.raises(ConfigError, match=r"only the structured network .* 'nervenet' takes"):
         initialise_policy(nervenet_like, get_method("nervenet"), "Hopper", parts="G")
+
+
+def test_the_cli_choices_of_init_parts_are_the_copy_modes():
+    import typing
+
+    from turret.nn.init_from import INIT_PARTS
+    from turret.persist.config import InitParts
+
+    assert set(typing.get_args(InitParts)) == set(INIT_PARTS)

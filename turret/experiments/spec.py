@@ -262,7 +262,7 @@ def plan(
                 raise ConfigError(f"{spec.path} [methods.{label}] model: {e}") from e
             run_fields = _merge(s.get("run", {}), m["run"])
             budget = s.get("total_timesteps", RunConfig.total_timesteps)
-            budget = max(1, round(budget * m.get("steps_factor", 1.0)))
+            budget = max(1, round(budget * m["steps_factor"]))
             for seed in seeds:
                 fields = {
                     **run_fields,

@@ -18,6 +18,9 @@ from typing import Any, Literal
 
 from turret.errors import ConfigError
 
+#: ``RunConfig.init_parts``: what ``--init-from`` copies (``turret.nn.init_from.INIT_PARTS``).
+InitParts = Literal["all", "G"]
+
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
@@ -91,7 +94,7 @@ class RunConfig:
     """Continue the run in --run-dir from its last checkpoint."""
     init_from: str | None = None
     """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md). On the source's own robot add --ppo.adaptive-kl 0.01: at PPO's usual rate the first updates wreck a trained policy (docs/transfer_study.md); `turret transfer`'s default preset does so by itself (--own-robot-kl)."""
-    init_parts: Literal["all", "G"] = "all"
+    init_parts: InitParts = "all"
     """What --init-from copies: all (every weight whose role exists in the source) or G (the structured network's representation models, normaliser and log-std; both heads start fresh: a source's actions may not suit a robot of another body plan, docs/transfer_study.md). Needs --init-from and --method turret."""
     init_std_scale: float = 1.0
     """Multiply the action std that a start from a trained policy copies (--init-from, or a transfer's init_target) by this; 1 keeps the source's. Below 1 the first rollouts sample nearer the source's mean action: a std tuned on the source's robot makes a bigger robot fall (docs/transfer_study.md). Needs a start."""
@@ -194,8 +197,9 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(
             f"--init-std-scale must be positive (1 = the source's std), got {cfg.init_std_scale}"
         )
-    if cfg.init_parts not in ("all", "G"):
-        raise ConfigError(f"--init-parts must be all or G, got {cfg.init_parts!r}")
+    if cfg.init_parts not in typing.get_args(InitParts):
+        choices = " or ".join(typing.get_args(InitParts))
+        raise ConfigError(f"--init-parts must be {choices}, got {cfg.init_parts!r}")
     if cfg.init_parts != "all" and not cfg.init_from:
         raise ConfigError(
             f"--init-parts {cfg.init_parts} says what --init-from copies, and this run starts "
