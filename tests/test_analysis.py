@@ -153,3 +153,54 @@ def test_long_plot_titles_wrap_and_short_ones_stay(tmp_path, monkeypatch):
     assert seen[0].replace("\n", " ") == long and seen[0].count("\n") == 1
     assert max(len(line) for line in seen[0].split("\n")) <= 70
     assert seen[1] == "Hopper"
+
+
+def test_mean_ci_is_students_t_interval_by_hand():
+    from turret.analysis.metrics import mean_ci
+
+    mean, lo, hi = mean_ci(np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 9.0]]))
+    assert mean.tolist() == [3.0, 5.0]
+    # column 0: sd 2 (ddof 1), sem 2 / sqrt(3), t(0.975, 2 dof) = 4.302653
+    assert hi[0] - mean[0] == pytest.approx(4.302653 * 2 / np.sqrt(3), rel=1e-6)
+    assert mean[0] - lo[0] == pytest.approx(hi[0] - mean[0])
+    one = mean_ci(np.array([[7.0, 8.0]]))
+    assert [x.tolist() for x in one] == [[7.0, 8.0]] * 3  # one run: no band
+
+
+def test_smooth_is_a_trailing_moving_average():
+    from turret.analysis.metrics import smooth
+
+    assert smooth(np.array([0.0, 3.0, 6.0, 9.0]), 2).tolist() == [0.0, 1.5, 4.5, 7.5]
+    assert smooth(np.array([1.0, 5.0]), 1).tolist() == [1.0, 5.0]
+
+
+def test_plotted_curves_start_at_the_measured_jumpstart(tmp_path):
+    """The first update's return counts the fallen episodes only; the curve's step-0 point
+    is the initial policy's whole-episode return when the run measured it."""
+    import json
+
+    from turret.analysis.plots import _runs_on_grid, steps_label
+
+    run = _write_run(tmp_path / "a", [10.0, 20.0, 30.0, 40.0])
+    grid, values = _runs_on_grid([run], points=5, until_step=None, window=1)
+    assert grid[0] == 100.0 and values[0, 0] == 10.0  # no jumpstart.json: the first update
+    (run / "jumpstart.json").write_text(json.dumps({"mean": 250.0}))
+    grid, values = _runs_on_grid([run], points=5, until_step=None, window=1)
+    assert grid[0] == 0.0 and values[0, 0] == 250.0 and grid[-1] == 400.0
+    assert [steps_label(x) for x in (0, 20480, 1.5e6)] == ["0", "20.5k", "1.5M"]
+
+
+def test_early_stop_fraction_counts_updates_cut_below_the_configured_epochs(tmp_path):
+    import json
+
+    from turret.analysis.metrics import early_stop_fraction
+
+    run = tmp_path / "r"
+    run.mkdir()
+    rows = ["global_step,update,charts/episodic_return,losses/epochs"]
+    rows += [f"{i * 100},{i},1.0,{e}" for i, e in enumerate([4, 1, 4, 2], start=1)]
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    (run / "config.json").write_text(json.dumps({"run": {"ppo": {"update_epochs": 4}}}))
+    assert early_stop_fraction(run) == 0.5
+    (run / "metrics.csv").write_text("global_step,update,charts/episodic_return\n100,1,1.0\n")
+    assert np.isnan(early_stop_fraction(run))

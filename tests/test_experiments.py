@@ -359,3 +359,20 @@ def test_target_and_source_placeholders_are_filled_per_task(tmp_path):
     )
     with pytest.raises(ConfigError, match="names \\{source\\}, but task 'Hopper' has no sources"):
         plan(load_spec(path), "smoke", tmp_path)
+
+
+def test_numbered_source_and_robot_placeholders_name_each_source_and_its_robot(tmp_path):
+    path = _spec(tmp_path, target="Walker2d", sources='"Hopper-pjl2m-tkl", "Centipede-4-mlp"')
+    path.write_text(
+        path.read_text().replace(
+            'method = "ppo"',
+            'method = "cat"\nmodel = { sources = ["{robot}-mlp", "{robot2}-mlp"] }\n'
+            'run = { init_from = "{source2}" }',
+        )
+    )
+    run = plan(load_spec(path), "smoke", tmp_path)[0]
+    assert run.model.sources == ("Hopper-mlp", "Centipede-4-mlp")
+    assert run.run.init_from == "Centipede-4-mlp"
+    path.write_text(path.read_text().replace("{source2}", "{source3}"))
+    with pytest.raises(ConfigError, match=r"names \{source3\}, but task 'Walker2d' has only 2"):
+        plan(load_spec(path), "smoke", tmp_path)

@@ -225,6 +225,39 @@ def test_init_parts_G_copies_the_representation_and_leaves_both_heads_fresh():
         target.initialise_from(source, parts="heads")
 
 
+def test_init_parts_std_copies_only_the_log_std_onto_a_fresh_network():
+    """Scratch's control of a transfer to another robot: every weight and the normaliser as a
+    fresh network made them, the std the start would have (the source's mean x the scale)."""
+    cfg = StructuredConfig(action_decoder="per_joint_local")
+    source = _fresh("Hopper", cfg, seed=1)
+    source.obs_normalizer.update(torch.randn(40, *_info("Hopper").obs_shape) * 3)
+    with torch.no_grad():
+        source.log_std.copy_(torch.tensor([-1.0, -1.3, -1.6]))
+    target = _fresh("Walker2d", cfg, seed=2)
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    report = target.initialise_from(source, parts="std")
+    assert report["parts"] == "std" and report["copied"] == ["log_std"]
+    assert set(report["fresh"]) == set(before) - {"log_std"}
+    for key in report["fresh"]:
+        assert torch.equal(target.state_dict()[key], before[key]), key
+    torch.testing.assert_close(target.log_std, torch.full((6,), -1.3))
+
+
+def test_cli_init_parts_std_starts_fresh_at_the_scaled_std(tmp_path):
+    from turret.cli import main
+
+    src = _saved_source(tmp_path)
+    source, _ = load_policy(src)
+    run = tmp_path / "run"
+    main(_cli(run, "--init-from", str(src), "--init-parts", "std", "--init-std-scale", "0.5"))
+    report = json.loads((run / "init_from.json").read_text())
+    assert report["parts"] == "std" and report["copied"] == ["log_std"]
+    config = json.loads((run / "config.json").read_text())["run"]
+    assert config["init_parts"] == "std" and config["init_std_scale"] == 0.5
+    std = float((source.log_std.detach().exp() * 0.5).mean())
+    assert report["std_scale"] == f"x0.5: mean std {std:.3f}"
+
+
 def test_cli_init_parts_is_recorded_and_needs_a_start(tmp_path, capsys):
     from turret.cli import main
 
@@ -237,7 +270,7 @@ def test_cli_init_parts_is_recorded_and_needs_a_start(tmp_path, capsys):
         main(_cli(tmp_path / "no-start", "--init-parts", "G"))
     assert "this run starts from none: add --init-from" in capsys.readouterr().err
     assert not (tmp_path / "no-start").exists()
-    with pytest.raises(ConfigError, match="--init-parts must be all or G, got 'heads'"):
+    with pytest.raises(ConfigError, match="--init-parts must be all, G or std, got 'heads'"):
         validate(RunConfig(init_from=str(src), init_parts="heads"))  # a spec's typo
 
 

@@ -144,3 +144,53 @@ def test_included_runs_at_a_common_budget(tmp_path):
         write_report(stage, scratch="nope")
     with pytest.raises(ConfigError, match="positive number of steps"):
         write_report(stage, budget=0)
+
+
+def _with_start(path: Path, mean: float) -> Path:
+    (path / "jumpstart.json").write_text(json.dumps({"mean": mean, "episodes": 8}))
+    return path
+
+
+def test_the_results_table_of_a_two_task_grid_by_hand(tmp_path):
+    """Constant curves: each run's jumpstart, AUC and final return are its level, and the
+    IQM of two seeds is their mean (rliable's IQM of 2 values trims nothing)."""
+    levels = {("A", "turret"): (10.0, 30.0), ("A", "mlp"): (2.0, 4.0), ("B", "turret"): (5.0, 7.0)}
+    for (task, label), seeds in levels.items():
+        for seed, level in enumerate(seeds, start=1):
+            _fake_run(tmp_path, task, label, seed, [level] * 4)
+    text = write_report(tmp_path).read_text()
+    table = text[text.index("## Results table") : text.index("## A")]
+    assert "| method | A | B |" in table
+    assert "| turret | 20.0 [10.0, 30.0] | 6.0 [5.0, 7.0] |" in table  # AUC
+    assert "| mlp | 3.0 [2.0, 4.0] | - |" in table  # no mlp run on B
+    assert table.count("| turret |") == 3  # jumpstart, AUC, final
+    data = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert data["A"]["methods"]["turret"]["auc"] == [20.0, 10.0, 30.0]
+    assert data["A"]["methods"]["mlp"]["final_runs"] == [2.0, 4.0]
+    assert data["B"]["threshold"] is None  # no scratch reference in this grid
+
+
+def test_a_threshold_below_a_runs_start_is_flagged(tmp_path):
+    for seed in (1, 2):
+        _with_start(_fake_run(tmp_path, "C", "transfer", seed, [500.0] * 5), 400.0 + seed)
+        _fake_run(tmp_path, "C", "scratch", seed, np.linspace(0, 100, 5))
+    text = write_report(tmp_path, scratch="scratch").read_text()
+    # scratch's final (100) is below the transfer's measured starts (401, 402)
+    assert "| transfer | 2 (2) | 500 | 401.5 [401.0, 402.0] |" in text
+    assert "0k (2/2), 2 at start |" in text
+    assert "**Threshold below the start** of transfer (2/2) runs" in text
+    assert "`--threshold C=RETURN`" in text
+    above = write_report(tmp_path, scratch="scratch", thresholds={"C": 450.0}).read_text()
+    assert "Threshold below the start" not in above and "Threshold: 450.0 (given)" in above
+    rows, _ = task_table(discover(tmp_path), "scratch", 450.0)
+    assert {r["label"]: r["at_start"] for r in rows} == {"transfer": 0, "scratch": 0}
+
+
+def test_report_methods_selects_labels_and_names_unknown_ones(tmp_path):
+    for label in ("a", "b", "c"):
+        _fake_run(tmp_path, "T", label, 1, [1.0, 2.0])
+    text = write_report(tmp_path, methods=("a", "c")).read_text()
+    assert "| a | 1 (1) |" in text and "| c | 1 (1) |" in text and "| b |" not in text
+    assert "--methods a --methods c" in text
+    with pytest.raises(ConfigError, match=r"--methods \['z'\]: no run has that label"):
+        write_report(tmp_path, methods=("a", "z"))

@@ -28,7 +28,8 @@ def initialise_policy(
     policy: nn.Module, spec: MethodSpec, source: str, parts: str = "all"
 ) -> dict[str, Any]:
     """``--init-from``: the policy starts from ``source``'s weights where they fit (with
-    ``parts="G"``, ``--init-parts G``: only its representation models and normaliser).
+    ``parts="G"``, ``--init-parts G``: only its representation models and normaliser; with
+    ``parts="std"``: only its log-std).
 
     Returns:
         What ``RUN/init_from.json`` holds: the copy report and the source's provenance.
@@ -46,8 +47,8 @@ def initialise_policy(
         )
     if parts != "all" and spec.name != "turret":
         raise ConfigError(
-            f"--init-parts {parts}: only the structured network (--method turret) has a "
-            f"representation G to start alone; method {spec.name!r} takes --init-parts all"
+            f"--init-parts {parts}: only the structured network (--method turret) starts from "
+            f"parts of a source; method {spec.name!r} takes --init-parts all"
         )
     source_policy, meta = load_policy(resolve_source(source))
     report = (

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,20 @@ def read_curve(run_dir: str | Path, key: str = RETURN_KEY) -> tuple[np.ndarray, 
     values = np.array([float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows])
     keep = np.isfinite(values)
     return steps[keep], values[keep]
+
+
+def early_stop_fraction(run_dir: str | Path) -> float:
+    """Fraction of a run's updates whose PPO epochs stopped early (``--ppo.target-kl``):
+    ``losses/epochs`` below the run's ``update_epochs``. NaN if the run logs no epochs."""
+    path = Path(run_dir)
+    epochs = json.loads((path / "config.json").read_text())["run"]["ppo"].get("update_epochs", 10)
+    _, done = read_curve(path, "losses/epochs") if _has_column(path, "losses/epochs") else ([], [])
+    return float(np.mean(np.asarray(done) < epochs)) if len(done) else float("nan")
+
+
+def _has_column(run_dir: Path, key: str) -> bool:
+    with (run_dir / "metrics.csv").open(newline="") as f:
+        return key in next(csv.reader(f), [])
 
 
 def truncate(
@@ -94,6 +109,44 @@ def bootstrap_ci(
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def mean_ci(values: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, ...]:
+    """``(mean, low, high)`` over runs of ``values [R, G]``, column by column: Student's t
+    interval of the mean (NaNs dropped per column; with one run low = high = mean). With 3
+    seeds t is 4.30, where the normal interval would claim 1.96 and look twice as sure."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=float)
+    n = np.isfinite(values).sum(0)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # columns of one run: no spread
+        mean = np.nanmean(values, 0)
+        sem = np.nanstd(values, 0, ddof=1) / np.sqrt(n)
+        half = stats.t.ppf(0.5 + confidence / 2.0, np.maximum(n - 1, 1)) * sem
+    half = np.where(n > 1, half, 0.0)
+    return mean, mean - half, mean + half
+
+
+def with_start(run_dir: str | Path, steps: np.ndarray, values: np.ndarray) -> tuple:
+    """The curve with the initial policy's measured return as its point at step 0, where
+    the run measured one (``RUN/jumpstart.json``): the first update's return counts only
+    the episodes that ended inside it, mostly falls, and understates a good start."""
+    path = Path(run_dir) / "jumpstart.json"
+    if not path.is_file():
+        return steps, values
+    start = float(json.loads(path.read_text())["mean"])
+    return np.concatenate([[0.0], steps]), np.concatenate([[start], values])
+
+
+def smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average over ``window`` points (the first points average fewer)."""
+    if window <= 1 or len(values) == 0:
+        return values
+    c = np.cumsum(np.insert(np.asarray(values, dtype=float), 0, 0.0))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
 
 
 def on_grid(curves: list[tuple[np.ndarray, np.ndarray]], grid: np.ndarray) -> np.ndarray:

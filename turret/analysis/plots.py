@@ -1,4 +1,4 @@
-"""Plots: learning curves (mean and std over seeds) and omega over an episode."""
+"""Plots: learning curves (mean and 95% interval over seeds), interval estimates and omega."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display on servers
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import FuncFormatter
 
-from turret.analysis.metrics import on_grid, read_curve, truncate
+from turret.analysis.metrics import mean_ci, on_grid, read_curve, smooth, truncate, with_start
 
 
 def _wrap(title: str) -> str:
@@ -20,13 +21,50 @@ def _wrap(title: str) -> str:
     return "\n".join(textwrap.wrap(title, 70))
 
 
-def _save(fig: plt.Figure, out: str | Path) -> Path:
-    fig.tight_layout()
+def _save(fig: plt.Figure, out: str | Path, layout: bool = True) -> Path:
+    if layout:
+        fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def steps_label(x: float, _pos: object = None) -> str:
+    """An env-step tick: 0, 20k, 1.5M."""
+    if abs(x) >= 1e6:
+        return f"{x / 1e6:.3g}M"
+    return f"{x / 1e3:.3g}k" if abs(x) >= 1e3 else f"{x:.0f}"
+
+
+def _runs_on_grid(
+    dirs: Sequence[str | Path], points: int, until_step: float | None, window: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(grid [P], values [R, P])``: each run's curve, its measured start at step 0, cut
+    at ``until_step``, smoothed over ``window`` updates; None when no run has a point."""
+    curves = []
+    for d in dirs:
+        steps, values = truncate(*read_curve(d), until_step)
+        if len(steps):
+            steps, values = with_start(d, steps, smooth(values, window))
+            curves.append((steps, values))
+    if not curves:
+        return None
+    grid = np.linspace(min(s[0] for s, _ in curves), max(s[-1] for s, _ in curves), points)
+    return grid, on_grid(curves, grid)
+
+
+def _draw(ax: plt.Axes, grid: np.ndarray, values: np.ndarray, label: str, **style) -> None:
+    mean, lo, hi = mean_ci(values)
+    (line,) = ax.plot(grid, mean, label=f"{label} (n={len(values)})", **style)
+    if len(values) > 1:
+        ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.18, lw=0)
+
+
+def _caption(window: int) -> str:
+    text = "mean over seeds, band: 95% t-interval; step 0: the initial policy's measured return"
+    return text + (f"; smoothed over {window} updates" if window > 1 else "")
 
 
 def plot_learning_curves(
@@ -35,8 +73,10 @@ def plot_learning_curves(
     title: str = "",
     points: int = 200,
     until_step: float | None = None,
+    window: int = 1,
 ) -> Path:
-    """One line per group (method): mean over its runs, shaded +- std, against env steps.
+    """One line per group (method): the mean over its runs with a 95% t-interval band,
+    against env steps, each run starting at its measured initial return where it has one.
 
     Args:
         groups: ``{label: [run_dir, ...]}``.
@@ -44,25 +84,19 @@ def plot_learning_curves(
         title: Figure title.
         points: Resolution of the common step grid.
         until_step: Plot each run only up to this step (default: to its end).
+        window: Moving average over this many updates (1: none; the caption says so).
     """
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     for label, dirs in groups.items():
-        curves = [truncate(*read_curve(d), until_step) for d in dirs]
-        curves = [c for c in curves if len(c[0])]
-        if not curves:
-            continue
-        end = max(s[-1] for s, _ in curves)
-        grid = np.linspace(min(s[0] for s, _ in curves), end, points)
-        values = on_grid(curves, grid)
-        with np.errstate(all="ignore"):
-            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-        ax.plot(grid, mean, label=f"{label} (n={len(curves)})")
-        ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
-    ax.set_xlabel("environment steps")
+        drawn = _runs_on_grid(dirs, points, until_step, window)
+        if drawn is not None:
+            _draw(ax, *drawn, label)
+    ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+    ax.set_xlabel("environment steps\n" + _caption(window), fontsize=9)
     ax.set_ylabel("episodic return")
     ax.set_title(_wrap(title))
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     return _save(fig, out)
 
 
@@ -80,38 +114,64 @@ def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: 
     return _save(fig, out)
 
 
+def _styles(labels: Sequence[str]) -> dict[str, dict[str, object]]:
+    """One colour per label, with a second line style past ten (tab10 repeats)."""
+    colors = plt.get_cmap("tab10").colors
+    dashes = ("-", "--", ":")
+    return {
+        lb: {"color": colors[i % 10], "linestyle": dashes[(i // 10) % 3]}
+        for i, lb in enumerate(labels)
+    }
+
+
 def plot_task_curves(
     tasks: Mapping[str, Mapping[str, Sequence[str | Path]]],
     out: str | Path,
     points: int = 200,
     until_step: float | None = None,
+    window: int = 1,
+    title: str = "",
 ) -> Path:
-    """The paper's Fig. 3 layout: one panel per task, one line per method (mean over its
-    runs, shaded +- std), against env steps, each curve cut at ``until_step`` (all of it
-    when None). ``tasks``: ``{task: {label: [run_dir]}}``."""
+    """The paper's Fig. 3 layout: one panel per task (three to a row), one line per method
+    (mean over its runs, 95% t-interval band), one legend for all below the panels.
+
+    Args:
+        tasks: ``{task: {label: [run_dir]}}``.
+        out: PNG path.
+        points: Resolution of each panel's step grid.
+        until_step: Cut every curve here (all of it when None).
+        window: Moving average over this many updates (1: none; the caption says so).
+        title: Figure title.
+    """
     n = len(tasks)
-    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.8), dpi=120, squeeze=False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    cols = min(3, n)
+    rows = -(-n // cols)
     labels = list(dict.fromkeys(lb for groups in tasks.values() for lb in groups))
-    for ax, (task, groups) in zip(axes[0], tasks.items(), strict=True):
+    styles = _styles(labels)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(4.4 * cols, 3.3 * rows + 0.5 + 0.22 * -(-len(labels) // 4)),
+        dpi=120, squeeze=False,
+    )  # fmt: skip
+    for ax, (task, groups) in zip(axes.flat, tasks.items(), strict=False):  # n <= panels
         for label, dirs in groups.items():
-            cut = (truncate(*read_curve(d), until_step) for d in dirs)
-            curves = [c for c in cut if len(c[0])]
-            if not curves:
-                continue
-            grid = np.linspace(min(s[0] for s, _ in curves), max(s[-1] for s, _ in curves), points)
-            values = on_grid(curves, grid)
-            with np.errstate(all="ignore"):
-                mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-            color = colors[labels.index(label) % len(colors)]
-            ax.plot(grid, mean, color=color, label=f"{label} (n={len(curves)})")
-            ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.2)
-        ax.set_title(task)
-        ax.set_xlabel("environment steps")
+            drawn = _runs_on_grid(dirs, points, until_step, window)
+            if drawn is not None:
+                _draw(ax, *drawn, label, **styles[label])
+        ax.set_title(task, fontsize=10)
+        ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+        ax.tick_params(labelsize=8)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("episodic return")
-    return _save(fig, out)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("episodic return")
+    handles = [plt.Line2D([], [], lw=2, **styles[lb]) for lb in labels]
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8,
+               frameon=False)  # fmt: skip
+    fig.suptitle(_wrap(title) if title else "", fontsize=11)
+    fig.tight_layout(rect=(0, 0.06 + 0.03 * -(-len(labels) // 4), 1, 1))
+    fig.text(0.01, 0.005, "x: environment steps; " + _caption(window), fontsize=7, color="0.35")
+    return _save(fig, out, layout=False)
 
 
 def plot_intervals(

@@ -41,11 +41,13 @@ import numpy as np
 
 from turret.analysis.metrics import (
     area_under_curve,
+    early_stop_fraction,
     final_return,
     read_curve,
     run_jumpstart,
     truncate,
 )
+from turret.persist.checkpoint import atomic_write_json
 
 REPS = 2000
 """Bootstrap replications of every interval."""
@@ -139,11 +141,18 @@ def time_to_threshold(
     return float(steps[hit[0] + w - 1]) if len(hit) else float("inf")
 
 
+def _mean_finite(values: list[float]) -> float:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
 def task_table(
     runs: list[RunInfo], scratch: str | None, threshold: float | None, budget: float | None = None
 ) -> tuple[list[dict[str, Any]], float | None]:
     """One row of statistics per label of one task, every curve cut at ``budget`` steps
-    (all of it when None); returns ``(rows, threshold used)``."""
+    (all of it when None); returns ``(rows, threshold used)``. A row's ``at_start`` counts
+    its runs whose initial policy already scores the threshold: their time to it measures
+    nothing, and the report flags them."""
     labels = list(dict.fromkeys(r.label for r in runs))
     paths = {lb: [r.path for r in runs if r.label == lb] for lb in labels}
     curves = {lb: [truncate(*read_curve(p), budget) for p in ps] for lb, ps in paths.items()}
@@ -168,6 +177,7 @@ def task_table(
             "finished": sum(r.status == "finished" for r in mine),
             "running": sum(r.status == "running" for r in mine),
             "steps": min(min(r.steps, budget or r.steps) for r in mine),
+            "early_stops": _mean_finite([early_stop_fraction(p) for p in paths[lb]]),
         }
         for metric, vals in per_run[lb].items():
             row[metric] = iqm_ci(vals)
@@ -176,6 +186,7 @@ def task_table(
             times = np.array([time_to_threshold(s, v, threshold) for s, v in curves[lb]])
             row["time_to_threshold"] = float(np.median(times))
             row["reached"] = int(np.isfinite(times).sum())
+            row["at_start"] = int((per_run[lb]["jumpstart"] >= threshold).sum())
         if scratch in per_run and lb != scratch:
             ref = iqm_ci(per_run[scratch]["auc"])[0]
             row["transfer_ratio"] = (row["auc"][0] - ref) / abs(ref) if ref else float("nan")
@@ -212,34 +223,34 @@ def _steps(x: float) -> str:
     return "never" if not np.isfinite(x) else f"{x / 1e3:,.0f}k"
 
 
-def write_report(
-    root: str | Path,
-    out: str | Path | None = None,
-    thresholds: Mapping[str, float] | None = None,
-    include: tuple[str | Path, ...] = (),
-    budget: float | None = None,
-    scratch: str | None = None,
-) -> Path:
-    """Writes ``OUT/report.md`` (default ``ROOT/report/``) with curves and interval plots.
+@dataclasses.dataclass(frozen=True)
+class Collected:
+    """The runs a report covers, grouped by task, in the grid's order of methods."""
 
-    Args:
-        root: The grid (its ``experiment.json`` orders the methods and names scratch).
-        out: Output directory.
-        thresholds: ``{task: return}`` for the time to threshold.
-        include: More directories whose runs join the report (after the grid's methods).
-        budget: Cut every curve at this many env steps.
-        scratch: The from-scratch label (default: the grid's).
+    root: Path
+    runs: list[RunInfo]
+    by_task: dict[str, list[RunInfo]]
+    manifest: dict[str, Any]
+    """The grid's ``experiment.json`` (empty outside a grid)."""
+    scratch: str | None
+    include: tuple[str | Path, ...]
+
+
+def collect(
+    root: str | Path,
+    include: tuple[str | Path, ...] = (),
+    scratch: str | None = None,
+    methods: tuple[str, ...] = (),
+) -> Collected:
+    """Every run below ``root`` and the ``include`` directories, each once, ordered by the
+    grid's methods; only the labels in ``methods`` when it names some.
 
     Raises:
-        ConfigError: no run below ``root``, a run found twice, or a bad budget.
+        ConfigError: no run, a run found twice, an unknown ``scratch`` or ``methods`` label.
     """
-    from turret.analysis.plots import plot_intervals, plot_task_curves
     from turret.errors import ConfigError
 
     root = Path(root)
-    out = Path(out) if out is not None else root / "report"
-    if budget is not None and budget <= 0:
-        raise ConfigError(f"--budget must be a positive number of steps, got {budget}")
     runs = discover(root)
     if not runs:
         raise ConfigError(f"no run directories (config.json + metrics.csv) below {root}")
@@ -257,98 +268,160 @@ def write_report(
                 f"{r.task} {r.label} seed {r.seed} is both {other} and {r.path}; include "
                 "each run once (rename one run directory's label to keep both)"
             )
+    unknown = sorted(set(methods) - {r.label for r in runs})
+    if unknown:
+        raise ConfigError(f"--methods {unknown}: no run has that label")
+    if methods:
+        runs = [r for r in runs if r.label in methods]
     manifest_path = root / "experiment.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
-    order = manifest.get("methods", [])
-    rank = {lb: i for i, lb in enumerate(order)}
+    rank = {lb: i for i, lb in enumerate(manifest.get("methods", []))}
     runs.sort(key=lambda r: (rank.get(r.label, len(rank)), r.label, r.seed))
     if scratch is not None and not any(r.label == scratch for r in runs):
         raise ConfigError(f"--scratch {scratch!r}: no run has that label")
-    scratch = scratch or manifest.get("scratch")  # a grid's may not have run yet
     tasks = list(dict.fromkeys(manifest.get("tasks", {}))) + sorted({r.task for r in runs})
     tasks = [t for t in dict.fromkeys(tasks) if any(r.task == t for r in runs)]
     by_task = {t: [r for r in runs if r.task == t] for t in tasks}
-    thresholds = dict(thresholds or {})
-    tables, used = {}, {}
-    for t, rs in by_task.items():
-        tables[t], used[t] = task_table(rs, scratch, thresholds.get(t), budget)
+    scratch = scratch or manifest.get("scratch")  # a grid's may not have run yet
+    return Collected(root, runs, by_task, manifest, scratch, tuple(include))
 
-    out.mkdir(parents=True, exist_ok=True)
-    curves_png = plot_task_curves(
-        {
-            t: {
-                lb: [r.path for r in rs if r.label == lb]
-                for lb in dict.fromkeys(r.label for r in rs)
-            }
-            for t, rs in by_task.items()
-        },
-        out / "curves.png",
-        until_step=budget,
-    )
-    intervals_png = plot_intervals(
-        {
-            t: {row["label"]: {"AUC": row["auc"], "final return": row["final"]} for row in rows}
-            for t, rows in tables.items()
-        },
-        out / "intervals.png",
-    )
-    title = manifest.get("experiment", root.name)
-    lines = [
-        f"# Report: {title}" + (f" ({manifest['scale']} scale)" if "scale" in manifest else ""),
-        "",
+
+def compute(
+    c: Collected, thresholds: Mapping[str, float], budget: float | None
+) -> tuple[dict[str, list[dict[str, Any]]], dict[str, float | None]]:
+    """``(tables, thresholds used)``: ``task_table`` of every task."""
+    tables, used = {}, {}
+    for t, rs in c.by_task.items():
+        tables[t], used[t] = task_table(rs, c.scratch, thresholds.get(t), budget)
+    return tables, used
+
+
+def _number(x: float) -> float | None:
+    """JSON's number for ``x``: None for NaN and infinity (never reached)."""
+    return float(x) if np.isfinite(x) else None
+
+
+def summary(
+    tables: Mapping[str, list[dict[str, Any]]], used: Mapping[str, float | None]
+) -> dict[str, Any]:
+    """The tables as JSON data (``report/summary.json``): per task its threshold and, per
+    label, each metric's ``[IQM, low, high]`` and per-run values."""
+    out: dict[str, Any] = {}
+    for task, rows in tables.items():
+        labels: dict[str, Any] = {}
+        for row in rows:
+            entry = {k: row[k] for k in ("runs", "finished", "steps")}
+            for m in ("jumpstart", "auc", "final"):
+                entry[m] = [_number(x) for x in row[m]]
+                entry[f"{m}_runs"] = [_number(x) for x in row[f"{m}_runs"]]
+            for k in ("time_to_threshold", "reached", "at_start", "transfer_ratio", "early_stops"):
+                if k in row:
+                    entry[k] = _number(row[k])
+            labels[row["label"]] = entry
+        thr = used[task]
+        out[task] = {"threshold": None if thr is None else _number(thr), "methods": labels}
+    return out
+
+
+def _task_lines(task: str, rows: list[dict[str, Any]], thr: float | None, given: bool) -> list[str]:
+    """A task's section: its threshold, the table, and the flag of rows starting above it."""
+    lines = [f"## {task}", ""]
+    if thr is not None:
+        how = "given" if given else "scratch's mean final return"
+        lines += [f"Threshold: {thr:.1f} ({how})", ""]
+    lines += [
+        "| method | runs (finished) | steps | jumpstart | AUC | final return | time to threshold | transfer ratio | updates stopped early |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    if manifest.get("about"):
-        lines += [manifest["about"], ""]
+    for row in rows:
+        state = f"{row['runs']} ({row['finished']})" + (
+            f", {row['running']} running" if row["running"] else ""
+        )
+        ttt = "-"
+        if "time_to_threshold" in row:
+            ttt = f"{_steps(row['time_to_threshold'])} ({row['reached']}/{row['runs']})"
+            if row["at_start"]:
+                ttt += f", {row['at_start']} at start"
+        ratio = f"{row['transfer_ratio']:+.2f}" if "transfer_ratio" in row else "-"
+        early = f"{row['early_stops']:.0%}" if np.isfinite(row["early_stops"]) else "-"
+        lines.append(
+            f"| {row['label']} | {state} | {row['steps']:,.0f} | {_fmt(row['jumpstart'])} | "
+            f"{_fmt(row['auc'])} | {_fmt(row['final'])} | {ttt} | {ratio} | {early} |"
+        )
+    low = [f"{r['label']} ({r['at_start']}/{r['runs']})" for r in rows if r.get("at_start")]
+    if low:
+        lines += [
+            "",
+            f"**Threshold below the start** of {', '.join(low)} runs: their initial policy "
+            "already scores it, so their time to threshold measures nothing. Give "
+            f"`--threshold {task}=RETURN` above their jumpstart to compare speeds.",
+        ]
+    return [*lines, ""]
+
+
+def _results_table(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
+    """Methods x tasks, one table per metric (the results table of a grid of tasks)."""
+    tasks = list(tables)
+    labels = list(dict.fromkeys(r["label"] for rows in tables.values() for r in rows))
+    cells = {(t, r["label"]): r for t, rows in tables.items() for r in rows}
+    lines = ["## Results table", ""]
+    for metric, name in (("jumpstart", "Jumpstart"), ("auc", "AUC"), ("final", "Final return")):
+        lines += [f"{name}, IQM [95% CI]:", "", "| method | " + " | ".join(tasks) + " |"]
+        lines.append("|---|" + "---:|" * len(tasks))
+        for lb in labels:
+            row = [_fmt(cells[t, lb][metric]) if (t, lb) in cells else "-" for t in tasks]
+            lines.append(f"| {lb} | " + " | ".join(row) + " |")
+        lines.append("")
+    return lines
+
+
+def render(
+    c: Collected,
+    tables: Mapping[str, list[dict[str, Any]]],
+    used: Mapping[str, float | None],
+    thresholds: Mapping[str, float],
+    budget: float | None,
+    figures: tuple[str, str],
+    methods: tuple[str, ...] = (),
+    window: int = 1,
+) -> str:
+    """``report.md``'s text: the command that made it, the method, the figures, the tables."""
+    m = c.manifest
+    lines = [f"# Report: {m.get('experiment', c.root.name)}" + (
+        f" ({m['scale']} scale)" if "scale" in m else ""), ""]  # fmt: skip
+    if m.get("about"):
+        lines += [m["about"], ""]
     command = " ".join(
-        [f"turret report {root}", *(f"--include {d}" for d in include)]
+        [f"turret report {c.root}", *(f"--include {d}" for d in c.include)]
         + ([f"--budget {budget:.0f}"] if budget is not None else [])
-        + ([f"--scratch {scratch}"] if scratch and scratch != manifest.get("scratch") else [])
+        + ([f"--scratch {c.scratch}"] if c.scratch and c.scratch != m.get("scratch") else [])
         + [f"--threshold {t}={v:g}" for t, v in thresholds.items()]
+        + [f"--methods {lb}" for lb in methods]
+        + ([f"--smooth {window}"] if window > 1 else [])
     )
     lines += [
-        f"Made by `{command}` from {len(runs)} runs"
+        f"Made by `{command}` from {len(c.runs)} runs"
         + (f", every curve cut at {budget:,.0f} steps" if budget is not None else "")
         + ". IQM over seeds with "
         f"stratified-bootstrap 95% CIs (rliable, {REPS} replications). Jumpstart: the "
         "initial policy's mean return over whole episodes (`jumpstart.json`) where a run "
         "measured it, else the mean return over the first 5% of steps; AUC: mean return "
         "over training; final: last 10%. Time to threshold: median steps until a run's "
-        "5-update moving average reaches the threshold. Transfer ratio: (AUC - AUC scratch) / |AUC scratch|"
-        + (f", scratch = `{scratch}`." if scratch else " (no scratch reference)."),
+        "5-update moving average reaches the threshold. Updates stopped early: the share of "
+        "PPO updates whose epochs a target KL cut short. Transfer ratio: (AUC - AUC scratch) / |AUC scratch|"
+        + (f", scratch = `{c.scratch}`." if c.scratch else " (no scratch reference).")
+        + " Curves: mean over seeds with a 95% t-interval band, from each run's measured "
+        "initial return at step 0" + (f", smoothed over {window} updates." if window > 1 else "."),
         "",
-        f"![learning curves]({curves_png.name})",
+        f"![learning curves]({figures[0]})",
         "",
-        f"![interval estimates]({intervals_png.name})",
+        f"![interval estimates]({figures[1]})",
         "",
     ]
+    if len(tables) > 1:
+        lines += _results_table(tables)
     for t, rows in tables.items():
-        thr = used[t]
-        lines += [f"## {t}", ""]
-        if thr is not None:
-            lines += [
-                f"Threshold: {thr:.1f}"
-                + (" (scratch's mean final return)" if t not in thresholds else ""),
-                "",
-            ]
-        lines += [
-            "| method | runs (finished) | steps | jumpstart | AUC | final return | time to threshold | transfer ratio |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for row in rows:
-            state = f"{row['runs']} ({row['finished']})" + (
-                f", {row['running']} running" if row["running"] else ""
-            )
-            ttt = (
-                f"{_steps(row['time_to_threshold'])} ({row['reached']}/{row['runs']})"
-                if "time_to_threshold" in row
-                else "-"
-            )
-            ratio = f"{row['transfer_ratio']:+.2f}" if "transfer_ratio" in row else "-"
-            lines.append(
-                f"| {row['label']} | {state} | {row['steps']:,.0f} | {_fmt(row['jumpstart'])} | "
-                f"{_fmt(row['auc'])} | {_fmt(row['final'])} | {ttt} | {ratio} |"
-            )
-        lines.append("")
+        lines += _task_lines(t, rows, used[t], t in thresholds)
     if len(tables) > 1:
         agg = aggregate_final(tables)
         lines += [
@@ -360,14 +433,75 @@ def write_report(
         lines += ["| method | normalised final return |", "|---|---:|"]
         lines += [f"| {lb} | {v[0]:.2f} [{v[1]:.2f}, {v[2]:.2f}] |" for lb, v in agg.items()]
         lines.append("")
-    unfinished = [r for r in runs if r.status != "finished"]
+    unfinished = [r for r in c.runs if r.status != "finished"]
     if unfinished:
         lines += ["## Runs not finished", "", "| run | status | steps |", "|---|---|---:|"]
         lines += [
-            f"| {r.path.relative_to(root)} | {r.status} | {r.steps:,.0f} / {r.total_steps:,} |"
+            f"| {r.path.relative_to(c.root) if r.path.is_relative_to(c.root) else r.path} | "
+            f"{r.status} | {r.steps:,.0f} / {r.total_steps:,} |"
             for r in unfinished
         ]
         lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(
+    root: str | Path,
+    out: str | Path | None = None,
+    thresholds: Mapping[str, float] | None = None,
+    include: tuple[str | Path, ...] = (),
+    budget: float | None = None,
+    scratch: str | None = None,
+    methods: tuple[str, ...] = (),
+    window: int = 1,
+) -> Path:
+    """Writes ``OUT/report.md`` (default ``ROOT/report/``), ``summary.json``, the curves
+    and the interval plots: ``collect``, ``compute``, then render.
+
+    Args:
+        root: The grid (its ``experiment.json`` orders the methods and names scratch).
+        out: Output directory.
+        thresholds: ``{task: return}`` for the time to threshold.
+        include: More directories whose runs join the report (after the grid's methods).
+        budget: Cut every curve at this many env steps.
+        scratch: The from-scratch label (default: the grid's).
+        methods: Report only these labels (default: every label found).
+        window: Smooth the plotted curves over this many updates (the statistics never).
+
+    Raises:
+        ConfigError: no run below ``root``, a run found twice, a bad budget or window.
+    """
+    from turret.analysis.plots import plot_intervals, plot_task_curves
+    from turret.errors import ConfigError
+
+    if budget is not None and budget <= 0:
+        raise ConfigError(f"--budget must be a positive number of steps, got {budget}")
+    if window < 1:
+        raise ConfigError(f"--smooth must be at least 1 update (1: none), got {window}")
+    c = collect(root, include, scratch, methods)
+    thresholds = dict(thresholds or {})
+    tables, used = compute(c, thresholds, budget)
+    out = Path(out) if out is not None else c.root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    groups = {
+        t: {lb: [r.path for r in rs if r.label == lb] for lb in dict.fromkeys(r.label for r in rs)}
+        for t, rs in c.by_task.items()
+    }
+    name = c.manifest.get("experiment", c.root.name)
+    curves_png = plot_task_curves(
+        groups, out / "curves.png", until_step=budget, window=window, title=name
+    )
+    intervals_png = plot_intervals(
+        {
+            t: {row["label"]: {"AUC": row["auc"], "final return": row["final"]} for row in rows}
+            for t, rows in tables.items()
+        },
+        out / "intervals.png",
+    )
+    atomic_write_json(out / "summary.json", summary(tables, used))
+    text = render(
+        c, tables, used, thresholds, budget, (curves_png.name, intervals_png.name), methods, window
+    )
     report = out / "report.md"
-    report.write_text("\n".join(lines))
+    report.write_text(text)
     return report

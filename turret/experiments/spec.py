@@ -7,16 +7,19 @@ A spec is one TOML file in ``turret/experiments/specs/`` (or any path). It names
   plus ``model`` (fields of that method's config; a transfer method's ``sources`` default
   to the task's), ``run`` (``RunConfig`` fields, e.g. ``ppo``) and optionally
   ``steps_factor`` (this method trains for that multiple of each scale's budget: a longer
-  source next to the others, at every scale);
+  source next to the others, at every scale) and ``tasks`` (the targets it runs on, where
+  not all: an ablation on one task);
 * ``scales``: ``smoke`` (CI-sized), ``local`` (this machine) and ``paper`` (the paper's
   protocol), each with a budget, seeds, and optionally a subset of tasks and methods and
   ``run`` overrides;
 * ``scratch``: the label that learns from scratch, against which ``turret report``
   computes transfer ratios.
 
-In a method's ``model`` and ``run`` strings, ``{target}`` stands for the task's target and
-``{source}`` for its first source, so one method can name a per-task path or source
-(``init_from = "{source}"``: fine-tune from the task's source).
+In a method's ``model`` and ``run`` strings, ``{target}`` stands for the task's target,
+``{source}`` (or ``{source1}``, ``{source2}``, ...) for its first (K-th) source and
+``{robot}`` (``{robotK}``) for the robot that source was trained on, so one method can name
+a per-task path or source (``init_from = "{source}"``: fine-tune from the task's source;
+``init_from = "{robot}-nervenet"``: from the zoo's NerveNet of the source's robot).
 
 Planning builds every run's ``RunConfig`` and model config, so an unknown method, robot,
 source or config field fails here, before anything trains. A planned run lives in
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -78,7 +82,8 @@ class ExperimentSpec:
     tasks: dict[str, tuple[str, ...]]
     """``{target: sources}``, in the file's order."""
     methods: dict[str, dict[str, Any]]
-    """``{label: {"method": str, "model": dict, "run": dict, "steps_factor": float}}``."""
+    """``{label: {"method": str, "model": dict, "run": dict, "steps_factor": float,
+    "tasks": tuple | None}}`` (``tasks``: the targets the method runs on; None: all)."""
     scales: dict[str, dict[str, Any]]
     scratch: str | None
     path: Path
@@ -121,7 +126,9 @@ def load_spec(name_or_path: str | Path) -> ExperimentSpec:
         tasks[t["target"]] = tuple(t.get("sources", ()))
     methods = {}
     for label, m in data.get("methods", {}).items():
-        _check_keys(m, {"method", "model", "run", "steps_factor"}, f"{where} [methods.{label}]")
+        _check_keys(
+            m, {"method", "model", "run", "steps_factor", "tasks"}, f"{where} [methods.{label}]"
+        )
         if "method" not in m:
             raise ConfigError(
                 f"{where} [methods.{label}]: give the training method, e.g. method = 'ppo'"
@@ -137,11 +144,20 @@ def load_spec(name_or_path: str | Path) -> ExperimentSpec:
                 f"{where} [methods.{label}]: steps_factor must be a positive number (1.5: "
                 f"1.5 times each scale's total_timesteps), got {factor!r}"
             )
+        only = m.get("tasks")
+        if only is not None and not (
+            isinstance(only, list) and only and all(t in tasks for t in only)
+        ):
+            raise ConfigError(
+                f"{where} [methods.{label}]: tasks must list some of the spec's targets "
+                f"{list(tasks)}, got {only!r}"
+            )
         methods[label] = {
             "method": m["method"],
             "model": m.get("model", {}),
             "run": m.get("run", {}),
             "steps_factor": float(factor),
+            "tasks": tuple(only) if only is not None else None,
         }
     scales = data.get("scales", {})
     for scale, s in scales.items():
@@ -175,12 +191,35 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+_TEMPLATE = re.compile(r"\{(source|robot)(\d*)\}")
+
+
+def source_robot(source: str) -> str:
+    """The robot (env id) a source policy was trained on, from its ``model.json``."""
+    from turret.algos.loading import source_meta
+
+    env = source_meta(source).get("env", {})
+    if not isinstance(env, dict) or "env_id" not in env:
+        raise ConfigError(f"source {source!r} records no robot (model.json has no env.env_id)")
+    return env["env_id"]
+
+
 def _fill(value: Any, target: str, sources: tuple[str, ...]) -> Any:
-    """``value`` with ``{target}`` / ``{source}`` replaced in every string, at any depth."""
+    """``value`` with the templates replaced in every string, at any depth: ``{target}``;
+    ``{source}`` / ``{sourceK}``, the task's first / K-th source; ``{robot}`` / ``{robotK}``,
+    the robot that source was trained on (``"{robot}-nervenet"``: that robot's NerveNet)."""
     if isinstance(value, str):
-        if "{source}" in value and not sources:
-            raise ConfigError(f"{value!r} names {{source}}, but task {target!r} has no sources")
-        return value.replace("{target}", target).replace("{source}", sources[0] if sources else "")
+
+        def sub(m: re.Match) -> str:
+            k = int(m.group(2) or 1)
+            if not 1 <= k <= len(sources):
+                has = f"only {len(sources)}" if sources else "no"
+                raise ConfigError(
+                    f"{value!r} names {m.group(0)}, but task {target!r} has {has} sources"
+                )
+            return sources[k - 1] if m.group(1) == "source" else source_robot(sources[k - 1])
+
+        return _TEMPLATE.sub(sub, value.replace("{target}", target))
     if isinstance(value, dict):
         return {k: _fill(v, target, sources) for k, v in value.items()}
     if isinstance(value, list):
@@ -244,6 +283,9 @@ def plan(
     runs = []
     for target in tasks:
         for label in labels:
+            only = spec.methods[label]["tasks"]
+            if only is not None and target not in only:
+                continue  # the method runs on some tasks only (an ablation on one)
             m = _fill(spec.methods[label], target, spec.tasks[target])
             method = get_method(m["method"])
             model = dict(m["model"])

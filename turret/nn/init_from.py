@@ -18,7 +18,9 @@ weight of the target whose role exists in the source is copied:
 With ``parts="G"`` (``--init-parts G``) only ``G``, the normaliser and ``log_std`` are
 copied and both heads (``F_out``, the value head) start fresh: the study's question whether
 a source's representation helps a robot of another body plan when its head's actions do
-not (docs/transfer_study.md).
+not (docs/transfer_study.md). With ``parts="std"`` only ``log_std`` is: a network trained
+from scratch at exactly the std a transfer starts with, the control that separates what
+the source's weights give from what its narrower std gives.
 
 Everything else (a shape that differs) stays freshly initialised. The report lists both;
 ``train`` writes it, with the source's provenance, to ``RUN/init_from.json``. Nothing
@@ -53,6 +55,7 @@ def _source_tensor(source_state: dict, key: str, shared: bool) -> torch.Tensor |
 INIT_PARTS = {
     "all": None,  # every weight whose role exists in the source
     "G": ("obs_normalizer.", "actor.G.", "critic.G."),  # the representation; fresh heads
+    "std": (),  # nothing but log_std: a fresh network at the start's std (scratch's control)
 }
 
 
@@ -62,14 +65,16 @@ def initialise_from(target: nn.Module, source: Any, parts: str = "all") -> dict[
     Args:
         target: The ``TurretPolicy`` to initialise (in place).
         source: A ``TurretPolicy``, or a transfer run's policy (its ``target`` is used).
-        parts: A key of ``INIT_PARTS``: ``"all"``, or ``"G"`` for the representation
-            models and the normaliser only (both heads stay fresh).
+        parts: A key of ``INIT_PARTS``: ``"all"``, ``"G"`` for the representation
+            models and the normaliser only (both heads stay fresh), or ``"std"`` for
+            ``log_std`` alone.
 
     Returns:
         ``{"copied": [keys], "fresh": [keys], "log_std": how it was set}``.
 
     Raises:
-        CheckpointError: the source is not a structured policy, or no weight fits.
+        CheckpointError: the source is not a structured policy, or no weight fits (with
+            ``parts`` other than ``"std"``).
     """
     if parts not in INIT_PARTS:
         raise ValueError(f"parts must be one of {sorted(INIT_PARTS)}, got {parts!r}")
@@ -96,7 +101,7 @@ def initialise_from(target: nn.Module, source: Any, parts: str = "all") -> dict[
             copied.append(key)
         else:
             fresh.append(key)
-    if not any(k.startswith(("actor.", "critic.")) for k in copied):
+    if parts != "std" and not any(k.startswith(("actor.", "critic.")) for k in copied):
         raise CheckpointError(
             "no weight of the source fits the target network (different --model sizes or "
             "node features); fine-tune from a policy with the same --model.hidden, "

@@ -1,6 +1,6 @@
 """TURRET's structured policy network (Yang et al., AAAI 2024, §"Structured Policy Network").
 
-A robot's state is its morphology graph with node observations ``x_v`` (SPEC §2). The
+A robot's state is its morphology graph with node observations ``x_v`` (docs/spec.md §2). The
 network has four parts, named as in the paper:
 
     h_v^0      = F_in(x_v)                                   per-node MLP
@@ -9,13 +9,13 @@ network has four parts, named as in the paper:
     mu         = F_out(s_emb)                                MLP to all action means
 
 ``G = F_read . P . F_in`` is the *representation model*: it maps any robot's graph to one
-``s_emb`` in a space shared by all robots, which the transfer (SPEC §4) compares across
+``s_emb`` in a space shared by all robots, which the transfer (docs/spec.md §4) compares across
 source networks. The value network has the same structure and, in the ``paper`` preset,
 its own parameters; the project's default ``lean`` preset feeds the value head from the
 actor's ``G`` and puts ``F_read``'s PMA directly on ``P``'s output (``PRESETS``). The
 action std is a trainable state-independent vector.
 
-Deviations (SPEC §3): the readout masks padded rows out of attention (``readout_mask``;
+Deviations (docs/spec.md §3): the readout masks padded rows out of attention (``readout_mask``;
 False reproduces the paper's zero rows), and ``F_out``'s hidden pre-activations are
 exposed and can be mixed (``lateral``) for the transfer.
 
@@ -130,7 +130,8 @@ class TurretPolicy(nn.Module):
 
     def initialise_from(self, source: nn.Module, parts: str = "all") -> dict:
         """``--init-from``: copies ``source``'s weights where they fit (``turret.nn.init_from``;
-        ``parts="G"``: only the representation models and the normaliser)."""
+        ``parts="G"``: only the representation models and the normaliser; ``"std"``: only
+        the log-std)."""
         from turret.nn.init_from import initialise_from
 
         return initialise_from(self, source, parts)

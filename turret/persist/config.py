@@ -1,6 +1,6 @@
 """Run configuration: frozen dataclasses whose field docstrings are the ``--help`` text.
 
-``PPOConfig`` holds the algorithm's hyperparameters with SPEC §5's defaults; ``RunConfig``
+``PPOConfig`` holds the algorithm's hyperparameters with docs/spec.md §5's defaults; ``RunConfig``
 the experiment (env, method, budget, seed, run directory). Derived sizes are properties,
 never stored. ``to_dict`` / ``from_dict`` give the JSON form written to ``config.json``
 and checkpoints.
@@ -19,12 +19,12 @@ from typing import Any, Literal
 from turret.errors import ConfigError
 
 #: ``RunConfig.init_parts``: what ``--init-from`` copies (``turret.nn.init_from.INIT_PARTS``).
-InitParts = Literal["all", "G"]
+InitParts = Literal["all", "G", "std"]
 
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """PPO hyperparameters (SPEC §5; CleanRL's ``ppo_continuous_action`` defaults)."""
+    """PPO hyperparameters (docs/spec.md §5; CleanRL's ``ppo_continuous_action`` defaults)."""
 
     steps_per_update: int = 2048
     """Environment steps collected per update, summed over all parallel envs."""
@@ -95,7 +95,7 @@ class RunConfig:
     init_from: str | None = None
     """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md). On the source's own robot add --ppo.adaptive-kl 0.01: at PPO's usual rate the first updates wreck a trained policy (docs/transfer_study.md); `turret transfer`'s default preset does so by itself (--own-robot-kl)."""
     init_parts: InitParts = "all"
-    """What --init-from copies: all (every weight whose role exists in the source) or G (the structured network's representation models, normaliser and log-std; both heads start fresh: a source's actions may not suit a robot of another body plan, docs/transfer_study.md). Needs --init-from and --method turret."""
+    """What --init-from copies: all (every weight whose role exists in the source), G (the structured network's representation models, normaliser and log-std; both heads fresh) or std (only the log-std: from scratch at a start's initial std, the fair control of a transfer). Needs --init-from and --method turret (docs/transfer.md)."""
     init_std_scale: float = 1.0
     """Multiply the action std that a start from a trained policy copies (--init-from, or a transfer's init_target) by this; 1 keeps the source's. Below 1 the first rollouts sample nearer the source's mean action: a std tuned on the source's robot makes a bigger robot fall (docs/transfer_study.md). Needs a start."""
     checkpoint_every: int = 10
@@ -198,7 +198,8 @@ def validate(cfg: RunConfig) -> None:
             f"--init-std-scale must be positive (1 = the source's std), got {cfg.init_std_scale}"
         )
     if cfg.init_parts not in typing.get_args(InitParts):
-        choices = " or ".join(typing.get_args(InitParts))
+        *rest, last = typing.get_args(InitParts)
+        choices = f"{', '.join(rest)} or {last}"
         raise ConfigError(f"--init-parts must be {choices}, got {cfg.init_parts!r}")
     if cfg.init_parts != "all" and not cfg.init_from:
         raise ConfigError(
