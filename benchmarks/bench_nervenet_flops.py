@@ -31,7 +31,9 @@ from turret.persist.config import PPOConfig
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--robots", nargs="+", default=["Hopper", "Centipede-6", "Centipede-8"])
-    parser.add_argument("--batch", type=int, default=64, help="PPO minibatch (SPEC: 2048 / 32)")
+    parser.add_argument(
+        "--batch", type=int, default=64, help="PPO minibatch (docs/spec.md §5: 2048 / 32)"
+    )
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(1)

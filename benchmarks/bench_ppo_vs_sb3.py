@@ -1,6 +1,6 @@
 """Benchmark: turret's PPO against Stable-Baselines3's PPO, same task, same hyperparameters.
 
-Both train Hopper-v5 (gymnasium's HopperEnv in both cases) with SPEC §5's settings:
+Both train Hopper-v5 (gymnasium's HopperEnv in both cases) with docs/spec.md §5's settings:
 2048 steps per update split over ``--num-envs`` envs, minibatches of 64, 10 epochs,
 lr 3e-4 annealed linearly, gamma 0.99, GAE 0.95, clip 0.2, ent 0, vf 0.5, grad norm 0.5,
 64x64 tanh actor and critic, observation normalisation and reward scaling (SB3:

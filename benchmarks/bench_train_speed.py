@@ -1,11 +1,11 @@
 """Training steps/s of every structured-network preset and option, MLP ``ppo`` and SB3's PPO.
 
-The one-run benchmark of the speed issue. For each robot (default Hopper, Centipede-8 and
+The one-run training-speed benchmark. For each robot (default Hopper, Centipede-8 and
 Centipede-12) it measures, in one process and one after the other:
 
 1. Training speed. Each variant trains from scratch for ``--updates`` PPO updates of 2048
    steps with the goal's settings: 4 envs, 10 epochs, minibatches of 64, one torch thread
-   (SPEC §5 otherwise). Variants: SB3's MLP PPO on the flat observation (the reference),
+   (docs/spec.md §5 otherwise). Variants: SB3's MLP PPO on the flat observation (the reference),
    the project's MLP ``ppo``, the structured network's presets ``paper`` and ``lean``
    (the default), each option of ``lean`` alone on top of ``paper``, ``lean`` with fewer
    GAT layers, ``lean`` with the PPO-side trade-offs (5 epochs; minibatch 256), and the
@@ -47,7 +47,7 @@ from turret.persist.provenance import library_versions
 from turret.transfer.config import TransferConfig
 
 NUM_ENVS = 4
-"""The goal's setting (the speed issue): 2048 steps per update over 4 envs."""
+"""The speed benchmark's setting: 2048 steps per update over 4 envs."""
 
 #: ``name: (method, model config, PPO config)``; None model = the method's default.
 VARIANTS: dict[str, tuple[str, Any, PPOConfig]] = {
@@ -69,7 +69,7 @@ VARIANTS: dict[str, tuple[str, Any, PPOConfig]] = {
         PPOConfig(),
     ),
     "turret lean (default)": ("turret", StructuredConfig(), PPOConfig()),
-    # lean's decoder is per_joint_local since session 22; the speed issue measured this one
+    # lean's decoder is per_joint_local since 2026-12-17; the speed benchmark measured this one
     "turret lean, global head": ("turret", StructuredConfig(action_decoder="global"), PPOConfig()),
     "turret lean + num_layers=2": ("turret", StructuredConfig(num_layers=2), PPOConfig()),
     "turret lean, PPO 5 epochs": ("turret", StructuredConfig(), PPOConfig(update_epochs=5)),

@@ -53,7 +53,7 @@ def test_centipede_counts(n):
         model.body(i).name for i in range(model.nbody) if model.body(i).name.startswith("thigh_")
     ]
     assert len(legs) == n
-    # 3n - 2 for even n (SPEC); an odd n has one torso link per two legs too, so 3n - 1.
+    # 3n - 2 for even n (docs/spec.md §1); an odd n has one torso link per two legs too, so 3n - 1.
     assert model.nu == (3 * n - 2 if n % 2 == 0 else 3 * n - 1)
     assert model.nu == 2 * (math.ceil(n / 2) - 1) + 2 * n
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and model.opt.timestep == 0.01

@@ -232,7 +232,7 @@ def test_mlp_hidden_preactivations_and_lateral_hook():
 
 
 def test_lateral_mixing_of_two_sources_on_the_target_graph():
-    """SPEC §4 with the exposed API: z^j = p z^j + (1 - p) sum_i omega_i z_i^j."""
+    """docs/spec.md §4 with the exposed API: z^j = p z^j + (1 - p) sum_i omega_i z_i^j."""
     target_m, src_m = random_tree(12, seed=7), random_tree(5, seed=8)
     target = make_policy(target_m, seed=0)
     sources = [make_policy(src_m, seed=1), make_policy(random_tree(7, seed=9), seed=2)]

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 18: the fine-tune baselines' sources, reproducibly. For each method and robot: train
+# The fine-tune baselines' sources, reproducibly. For each method and robot: train
 # (spec `baseline-sources`, local scale: 1M steps, seed 1, 16 envs; resumable, so rerun
 # after a stop), then export the finished run into the zoo as ROBOT-METHOD.
 # Usage: bash results/baseline_sources/run.sh [METHOD [ROBOT...]]

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 18: NerveNet's size transfer, zero-shot. Each Centipede-4 NerveNet of the
+# NerveNet's size transfer, zero-shot. Each Centipede-4 NerveNet of the
 # `baselines` grid (300k steps) drives Centipede-4, -6 and -8 with the same weights
 # (`NerveNetPolicy.for_morphology`), mean action, 16 episodes, eval seed 12345.
 # Usage: bash results/nervenet_zero_shot/run.sh [SEED...]   (default 1 2 3)

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issues 17/18: zero-shot size transfer of the zoo's 1M-step graph sources (`baseline-sources`):
+# Zero-shot size transfer of the zoo's 1M-step graph sources (`baseline-sources`):
 # each drives Centipede-6, -8 and -12 with its own weights (`NerveNetPolicy.for_morphology`),
 # mean action, 16 episodes, eval seed 12345; on Centipede-8 also with sampled actions (as a
 # jumpstart samples them). NerveNet's paper: Centipede-6 -> 8 scores 1674.9.

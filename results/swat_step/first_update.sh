@@ -1,10 +1,10 @@
 #!/bin/bash
-# SWAT's first PPO updates on Centipede-4 at three step settings, 4 seeds each (session 16):
+# SWAT's first PPO updates on Centipede-4 at three step settings, 4 seeds each (2026-12-16):
 # two updates of 2048 steps with 16 envs, as in the `baselines` grid; prints each update's
 # approx. KL and clip fraction from metrics.csv. About 10 min on one core.
 # Run from the repository root: bash results/swat_step/first_update.sh > results/swat_step/first_update.txt
-OUT=${OUT:-/tmp/swat_first_update}
-for v in "SPEC §5 (lr 3e-4):" "lr 1e-4:--ppo.learning-rate 1e-4" "minibatch 256:--ppo.num-minibatches 8"; do
+OUT=${OUT:-runs/swat_first_update}
+for v in "PPO lr 3e-4:" "lr 1e-4:--ppo.learning-rate 1e-4" "minibatch 256:--ppo.num-minibatches 8"; do
   name=${v%%:*}; opts=${v#*:}
   for s in 1 2 3 4; do
     d=$OUT/${name// /_}-$s; rm -rf "$d"

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 17, the noise control of the local-head start (docs/transfer_study.md, "The local
+# The noise control of the local-head start (docs/transfer_study.md, "The local
 # per-joint head"): an untrained local-head network with Centipede-6-pjl's normaliser and
 # log-std, fine-tuned on Centipede-8 exactly as the transfer-study arm init-akl-pjl
 # (adaptive-KL 0.01, 81,920 steps, 16 envs, 8 jumpstart episodes). Resumable.

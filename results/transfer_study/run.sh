@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The transfer study's size transfer Centipede-{6,4} -> Centipede-8 (issue 17;
+# The transfer study's size transfer Centipede-{6,4} -> Centipede-8 (
 # docs/transfer_study.md). Run from the repository root; every step resumes or skips what
 # is already there. Costs here (2 cores): the two sources ~33 min side by side, the grid
-# about 9 h with 2 workers (30 arms x 3 seeds, 11-13 min per run two at a time; sessions 23-25).
+# about 9 h with 2 workers (30 arms x 3 seeds, 11-13 min per run two at a time; 2026-12-17 to 2026-12-18).
 set -eu
 T=.venv/bin/turret
 # 1. Per-joint-decoder sources, default (lean) network otherwise, 600k steps each; shipped

@@ -1,4 +1,4 @@
-"""Session 27: why the Centipede-6 -> 8 jumpstart tied NerveNet's. Centipede-6-pjl2m-tkl on
+"""2026-12-18: why the Centipede-6 -> 8 jumpstart tied NerveNet's. Centipede-6-pjl2m-tkl on
 Centipede-8, zero-shot, 64 sampled episodes (eval seed 12345) with NerveNet's mean log-std
 (Centipede-6-nervenet's) on every joint instead of its own; the same policies with their own
 std: results/transfer_study/jumpstart_c8_sampled64.txt. Prints both log-stds and the return.

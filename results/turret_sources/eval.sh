@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 17, session 25: deterministic returns (mean action, 16 episodes, turret eval's
+# Deterministic returns (mean action, 16 episodes, turret eval's
 # default seed) of the 2M target-KL sources (ROBOT-pjl2m-tkl) beside the zoo's other
 # sources of the same robots (zero-shot on other robots: results/nervenet_zero_shot/sources.sh).
 # Usage: bash results/turret_sources/eval.sh [ZOO_NAME_OR_RUN ...] > results/turret_sources/eval.txt

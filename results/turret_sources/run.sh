@@ -1,10 +1,10 @@
 #!/bin/bash
-# Issue 17: the default transfer's local per-joint-head sources at SPEC's 2M steps, reproducibly. For
+# The default transfer's local per-joint-head sources at 2M steps, reproducibly. For
 # each robot: train (spec `turret-sources`, local scale: 2M steps, seed 1, 16 envs;
 # resumable, so rerun after a stop), then export the finished run into the zoo as
 # ROBOT-pjl2m (method `turret`, PPO's annealed rate) or ROBOT-pjl2m-SUFFIX for the spec's
 # method turret-SUFFIX (turret-akl: PPO's KL-adaptive rate; -lr1e4, -tkl likewise), and
-# ROBOT-pjl3m-tkl for turret-tkl-3m (the same for 3M steps: Centipede-4's, session 29);
+# ROBOT-pjl3m-tkl for turret-tkl-3m (the same for 3M steps: Centipede-4's, 2026-12-18);
 # `turret experiment` rejects a METHOD the spec lacks and lists those it has. SEED=N (default
 # 1, the spec's one seed) trains seed N instead and names the entry ROBOT-pjl2m-SUFFIX-sN.
 # Usage: [METHOD=turret|turret-akl|turret-lr1e4|turret-tkl|turret-tkl-3m] [SEED=N] bash results/turret_sources/run.sh [ROBOT...]

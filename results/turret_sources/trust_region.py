@@ -1,7 +1,7 @@
 """Per-200k-step means of a run's training return, approx KL, clip fraction and entropy,
 and its training speed (steps per second of training time) in each 200k.
 
-Issue 17, session 24: the structured networks at PPO's annealed rate leave the trust
+The structured networks at PPO's annealed rate leave the trust
 region as their std shrinks. Usage:
     python results/turret_sources/trust_region.py RUN_DIR [RUN_DIR ...]
 trust_region.txt is its output for the runs of docs/transfer_study.md's table; the
@@ -20,7 +20,7 @@ COLUMNS = (RETURN_KEY, "losses/approx_kl", "losses/clipfrac", "losses/entropy")
 
 
 def table(run: Path) -> str:
-    all_steps, elapsed = read_curve(run, "time")  # training seconds, summed over sessions
+    all_steps, elapsed = read_curve(run, "time")  # training seconds, summed over resumed pieces
     bin_of_update = all_steps // BIN
     bins = np.unique(bin_of_update)
     means = []  # [column][bin]: NaN where a bin has no finite value of the column

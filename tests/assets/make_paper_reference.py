@@ -1,4 +1,4 @@
-"""Writes ``paper_reference.safetensors``: outputs of SPEC §3's network before the presets.
+"""Writes ``paper_reference.safetensors``: outputs of docs/spec.md §3's network before the presets.
 
 Run once at commit 38c6c9f (the last commit before ``--model.preset`` and the faster ops),
 from a checkout of that commit: ``python tests/assets/make_paper_reference.py``. The test

@@ -2,7 +2,7 @@
 
 The observation normaliser lives *inside* the policy as buffers, so a checkpoint is
 self-contained and a transfer source applies its own statistics to a target robot's
-nodes (SPEC §2, §4). For graph observations ``[B, N, F]`` the statistics have shape
+nodes (docs/spec.md §2, §4). For graph observations ``[B, N, F]`` the statistics have shape
 ``[F]``: one mean/variance per feature slot, shared over nodes, so they apply to any
 robot's graph whatever its number of nodes.
 """

@@ -1,4 +1,4 @@
-"""Centipede-n (NerveNet, Wang et al. 2018; the generator CAT also used), per SPEC §1.
+"""Centipede-n (NerveNet, Wang et al. 2018; the generator CAT also used), per docs/spec.md §1.
 
 ``ceil(n/2)`` spherical torsos in a chain along +x, two legs per torso (an odd n leaves
 the last torso with its left leg only). Torso k+1 hangs off torso k by a yaw and a pitch
@@ -90,7 +90,7 @@ def centipede_xml(n: int) -> str:
 
 
 def _torso_rule(torso_ids: np.ndarray):
-    """SPEC §1's Centipede health rule over the torso bodies."""
+    """docs/spec.md §1's Centipede health rule over the torso bodies."""
 
     def check(data: mujoco.MjData) -> str | None:
         pos = data.xpos[torso_ids]

@@ -1,4 +1,4 @@
-"""A robot as a graph: the morphology graph of a compiled ``mujoco.MjModel`` (SPEC §2).
+"""A robot as a graph: the morphology graph of a compiled ``mujoco.MjModel`` (docs/spec.md §2).
 
 Nodes are one root node (the body that carries the robot's free or planar root joints)
 followed by one node per actuated hinge joint, in actuator order, so that node ``i + 1``

@@ -30,7 +30,7 @@ from turret.persist.config import RunConfig
 from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
 
 #: The demo's sources when ``--source`` is not given: the local-head per-joint zoo entries
-#: at SPEC's 2M steps (until session 26 the 600k ``Centipede-6-pjl`` / ``Centipede-4-pjl``).
+#: at 2M steps, the reference ranges' budget (docs/spec.md §1).
 DEFAULT_SOURCES = ("Centipede-6-pjl2m-tkl", "Centipede-4-pjl2m-tkl")
 
 

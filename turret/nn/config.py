@@ -1,7 +1,7 @@
 """``StructuredConfig``: every size and choice of the structured network, and its presets.
 
 A frozen dataclass whose field docstrings are the ``--model.*`` help. ``preset`` fills the
-fields left unset (``None``): ``lean`` (the project default) or ``paper`` (SPEC §3, the
+fields left unset (``None``): ``lean`` (the project default) or ``paper`` (docs/spec.md §3, the
 network the zoo was trained with); see ``PRESETS`` and docs/structured_policy.md.
 """
 
@@ -19,10 +19,10 @@ from turret.nn.mlp import Activation
 PRESET_NAMES = ("lean", "paper")
 
 #: What each preset sets; every other field keeps its own default in both. ``paper`` is
-#: SPEC §3's network exactly as it was before presets existed (the zoo's policies);
+#: docs/spec.md §3's network exactly as it was before presets existed (the zoo's policies);
 #: ``lean`` is the project default, the measured trade-off of docs/structured_policy.md:
 #: one ``G`` for actor and critic, ``F_read``'s PMA straight on ``P``'s output, and since
-#: session 22 the local per-joint head (the transfer study's best: a policy of one robot
+#: 2026-12-17 the local per-joint head (the transfer study's best: a policy of one robot
 #: drives any other graph, and it trained faster than the other decoders on Centipede-4/6).
 PRESETS: dict[str, dict[str, object]] = {
     "lean": {
@@ -43,7 +43,7 @@ class StructuredConfig:
     """Sizes and choices of the structured network (``preset`` fills the fields left unset)."""
 
     preset: Literal["lean", "paper"] = "lean"
-    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; 1.9-3.3x faster to train) or paper (SPEC §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
+    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; 1.9-3.3x faster to train) or paper (docs/spec.md §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
     shared_representation: bool | None = None
     """One G feeding both the actor's F_out and the value head (default: from preset; lean True, paper False)."""
     hidden: int = 64
@@ -59,7 +59,7 @@ class StructuredConfig:
     heads: int = 4
     """Attention heads per GAT layer."""
     head_combine: Literal["mean", "concat"] = "concat"
-    """Combine GAT heads by concat (each head ``D / heads`` wide; GAT's hidden-layer form, 4x cheaper) or by mean (each head ``D`` wide). SPEC §3 allows either."""
+    """Combine GAT heads by concat (each head ``D / heads`` wide; GAT's hidden-layer form, 4x cheaper) or by mean (each head ``D`` wide). docs/spec.md §3 allows either."""
     negative_slope: float = 0.2
     """LeakyReLU slope of the GAT attention scores."""
     readout_heads: int = 4
@@ -73,7 +73,7 @@ class StructuredConfig:
     readout_layer_norm: bool = True
     """LayerNorms inside the Set Transformer blocks (Lee et al.'s MAB equation)."""
     readout_mask: bool = True
-    """Mask padded rows out of ``F_read`` (SPEC deviation); False feeds them as zero rows."""
+    """Mask padded rows out of ``F_read`` (a deviation from the paper, docs/spec.md §3); False feeds them as zero rows."""
     s_emb_dim: int = 64
     """Width of the state embedding ``s_emb``."""
     action_decoder: Literal["global", "per_joint", "per_joint_local"] | None = None
@@ -130,7 +130,7 @@ class StructuredConfig:
     def legacy_defaults(cls) -> dict:
         """What a config written before presets existed stands for: ``paper`` in full.
 
-        Every earlier run, checkpoint and zoo entry was SPEC §3's network; a key it lacks
+        Every earlier run, checkpoint and zoo entry was docs/spec.md §3's network; a key it lacks
         (``preset``, ``shared_representation``) means the paper's value, not today's default.
         """
         return dataclasses.asdict(cls(preset="paper"))
@@ -139,7 +139,7 @@ class StructuredConfig:
     def upgrade_dict(cls, d: dict) -> dict:
         """A saved config in today's form: one written before presets gets ``legacy_defaults``;
         one written before ``action_decoder`` existed had the global decoder, whatever its
-        preset (``lean``'s default became ``per_joint_local`` in session 22)."""
+        preset (``lean``'s default became ``per_joint_local`` on 2026-12-17)."""
         if "preset" not in d:
             return {**cls.legacy_defaults(), **d}
         return {"action_decoder": "global", **d}

@@ -9,7 +9,7 @@ each joint's action with one network shared by all joints instead. With
     mu_a = F_out([h_{a+1} || s_emb])        for every actuator a = 0 .. A-1
 
 where ``h_v`` is node ``v``'s final embedding from ``P`` (node ``a + 1`` is the joint of
-actuator ``a`` in every turret morphology, SPEC §2) and ``s_emb = F_read(H)`` the state
+actuator ``a`` in every turret morphology, docs/spec.md §2) and ``s_emb = F_read(H)`` the state
 embedding; ``F_out`` is one MLP ``D + s_emb_dim -> out_hidden -> 1``. The number of
 actions follows the graph, the outputs are equivariant under any reordering of the joint
 nodes, and a padded node changes nothing of the real joints' actions. Its hidden

@@ -1,7 +1,7 @@
 """The propagation layers of ``P``: a dense multi-head GAT layer and its mean ablation.
 
 ``DenseGATConv`` is the graph attention layer of Velickovic et al. (2018), "Graph Attention
-Networks", in the form used by TURRET (paper eq. for ``alpha_vu^{k+1}``, SPEC §3), computed
+Networks", in the form used by TURRET (paper eq. for ``alpha_vu^{k+1}``, docs/spec.md §3), computed
 over a padded neighbour table: a robot graph has at most a few dozen nodes and every node
 a handful of neighbours (at most 5 in every shipped robot), so the scores and their softmax
 live in a small ``[B, H, N, D]`` tensor (``D`` = largest neighbourhood) and only the final
@@ -12,7 +12,7 @@ follows torch_geometric's ``GATConv`` conventions (argument names, parameter nam
 (``tests/test_nn_gat.py``). Subscript ``_i``/``v`` is the target
 node, ``_j``/``u`` the source (neighbour) node.
 
-``MeanAggregation`` is the "TURRET w/o attention" ablation (SPEC §4): the same layer with
+``MeanAggregation`` is the "TURRET w/o attention" ablation (docs/spec.md §4): the same layer with
 ``alpha_vu = 1 / |N(v)|``, i.e. plain mean-aggregation message passing. ``Propagation``
 stacks ``K`` of either, each followed by ELU: the paper's propagation model ``P``.
 
@@ -269,7 +269,7 @@ class DenseGATConv(nn.Module):
 
 
 class MeanAggregation(nn.Module):
-    r"""Mean-aggregation message passing ("TURRET w/o attention", SPEC §4).
+    r"""Mean-aggregation message passing ("TURRET w/o attention", docs/spec.md §4).
 
     .. math::
         x_v' = \frac{1}{|\mathcal{N}(v)|} \sum_{u \in \mathcal{N}(v)} W x_u + b

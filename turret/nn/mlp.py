@@ -1,6 +1,6 @@
 """Small MLPs that can run layer by layer, for ``F_in``, ``F_out`` and the value head.
 
-TURRET's transfer (paper §"Adaptive Policy Transfer", SPEC §4) mixes the *pre-activation*
+TURRET's transfer (paper §"Adaptive Policy Transfer", docs/spec.md §4) mixes the *pre-activation*
 of every hidden layer ``j`` of the target's ``F_out`` (and value head) with those of the
 frozen sources:
 
@@ -55,7 +55,8 @@ def mlp_forward(
 
     Every layer but the last is a *hidden* layer ``j``: ``z^j = layers[j](h^{j-1})``, then
     ``z^j = lateral(j, z^j)`` if a hook is given, then ``h^j = activation(z^j)``. The last
-    layer is the output layer and is never mixed (SPEC §4: output layers stay task-specific).
+    layer is the output layer and is never mixed (docs/spec.md §4: output layers stay
+    task-specific).
 
     Args:
         layers: The linear layers, input first.

@@ -8,11 +8,11 @@ One class per equation of Lee et al. (2019), "Set Transformer" (ICML), §3:
     SAB(X)    = MAB(X, X)
     PMA_k(Z)  = MAB(S, rFF(Z)),          S: k learnable seed vectors
 
-and the readout of TURRET (paper eq. for ``S_emb``; Buterez et al. 2022; SPEC §3):
+and the readout of TURRET (paper eq. for ``S_emb``; Buterez et al. 2022; docs/spec.md §3):
 
     s_emb = F_read(H) = 1/k sum_k [Linear(SAB(PMA_k(SAB(SAB(H)))))]_k
 
-``rFF`` is a row-wise ``Linear + ReLU``. **Deviation (SPEC §3)**: padded rows are
+``rFF`` is a row-wise ``Linear + ReLU``. **Deviation (docs/spec.md §3)**: padded rows are
 excluded from attention by a key padding mask, so ``s_emb`` does not depend on how far a
 graph is padded. ``SetTransformerReadout(mask_padding=False)`` reproduces the paper: padded
 rows are set to zero and attended to like real nodes.
@@ -154,8 +154,8 @@ class SetTransformerReadout(nn.Module):
         encoder_layers: Number of SABs in the encoder.
         decoder_layers: Number of SABs after the PMA.
         layer_norm: LayerNorms inside every MAB.
-        mask_padding: True (default, SPEC deviation): padded rows are masked out of
-            attention. False (paper): padded rows are zeroed and attended to.
+        mask_padding: True (default, a deviation from the paper, docs/spec.md §3): padded
+            rows are masked out of attention. False (paper): padded rows are zeroed and attended to.
 
     Shapes:
         - input: ``H [B, N, d]``, ``mask [B, N]`` / ``[N]`` (True = real node) or None

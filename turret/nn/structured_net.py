@@ -1,6 +1,6 @@
 """The structured network's parts: ``G = F_read . P . F_in`` and an MLP head on it.
 
-Equations (Yang et al., AAAI 2024, §"Structured Policy Network"; SPEC §3):
+Equations (Yang et al., AAAI 2024, §"Structured Policy Network"; docs/spec.md §3):
 
     h_v^0      = F_in(x_v)                                   per-node MLP
     h_v^{k+1}  = ELU(sum_u alpha_vu^{k+1} W^{k+1} h_u^k),    P: K multi-head GAT layers
@@ -37,7 +37,7 @@ class RepresentationModel(nn.Module):
     """``G = F_read . P . F_in``: node observations of any robot -> ``s_emb``.
 
     Args:
-        feature_dim: Node feature width ``F`` (same for every robot, SPEC §2).
+        feature_dim: Node feature width ``F`` (same for every robot, docs/spec.md §2).
         cfg: Network config.
 
     Shapes:

@@ -23,7 +23,7 @@ network of the same structure, its per-node outputs averaged (SWAT's critic is a
 Q function). Dropout is 0. All weights but ``log_std`` are independent of the robot's size,
 so ``--init-from`` moves a SWAT policy to any robot (``initialise_from``).
 
-SWAT trained with Adam at 1e-4 (``--lr`` in its ``arguments.py``). Under SPEC §5's PPO rate
+SWAT trained with Adam at 1e-4 (``--lr`` in its ``arguments.py``). Under docs/spec.md §5's PPO rate
 of 3e-4 this network's first update moves the action means by tens of stds on Centipede-4
 (approx. KL up to 8568) and a seed can stay saturated; pass ``--ppo.learning-rate 1e-4``
 (the ``baselines`` grid's ``swat-lr1e-4`` arm; docs/baselines.md).

@@ -1,4 +1,4 @@
-"""Configuration of TURRET's adaptive policy transfer (SPEC §4)."""
+"""Configuration of TURRET's adaptive policy transfer (docs/spec.md §4)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from turret.transfer.start import own_robot_start
 OMEGA_DISTANCES = ("absolute", "relative")
 
 #: What each ``TransferConfig.preset`` sets; a field given explicitly overrides it.
-#: ``paper`` is the formula of the paper (SPEC §4) exactly as the project had it before
+#: ``paper`` is the formula of the paper (docs/spec.md §4) exactly as the project had it before
 #: presets; the default is the transfer study's best measured configuration
 #: (docs/transfer_study.md).
 _PAPER: dict[str, object] = {

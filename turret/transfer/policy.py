@@ -1,4 +1,4 @@
-"""TURRET's adaptive multi-source policy transfer (method ``turret-transfer``, SPEC §4).
+"""TURRET's adaptive multi-source policy transfer (method ``turret-transfer``, docs/spec.md §4).
 
 The target robot's policy is a ``TurretPolicy`` trained with PPO. N frozen source
 ``TurretPolicy``s, trained on other robots, read the *target's* graph (each through its own
@@ -22,7 +22,7 @@ reads the ``s_emb_i`` of its one ``G``). Sources and target may be of either pre
 rollout batch are computed once and cached for the PPO epochs (``rollout_aux``): they are
 fixed functions of the observation.
 
-Options for the transfer study (issue 17), all off in the paper's formula: ``lateral=
+Options for the transfer study, all off in the paper's formula: ``lateral=
 "additive"`` (``z + (1 - p) sum_i omega_i z_i``, so the target's own layers get full
 gradients while p is small), ``adapters`` (learned ``U_i^j``, identity at the start, on
 each source's hidden pre-activations) and ``learn_p`` (CAT/MIKT's learned independence,

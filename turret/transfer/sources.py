@@ -39,7 +39,7 @@ def load_source(source: str) -> tuple[TurretPolicy, dict]:
 
 
 def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> None:
-    """SPEC §4: lateral mixing needs equal hidden widths and a shared embedding width."""
+    """docs/spec.md §4: lateral mixing needs equal hidden widths and a shared embedding width."""
     t, s = target.cfg, source.cfg
     problems = []
     if tuple(s.out_hidden) != tuple(t.out_hidden):

@@ -1,4 +1,5 @@
-"""The math of TURRET's adaptive policy transfer (paper §"Adaptive Policy Transfer", SPEC §4).
+"""The math of TURRET's adaptive policy transfer (paper §"Adaptive Policy Transfer";
+docs/spec.md §4).
 
 Pure functions of tensors:
 
@@ -7,7 +8,7 @@ Pure functions of tensors:
     z^j      <- p * z^j + (1 - p) * sum_i omega_i * z_i^j                lateral_mix
     p(t)      = p_start + (1 - p_start) * min(1, t / (ramp * T))          p_schedule
 
-and the transfer study's alternatives to the paper's gradient path (issue 17; all opt-in):
+and the transfer study's alternatives to the paper's gradient path (all opt-in):
 
     z^j      <- z^j + (1 - p) * sum_i omega_i * z_i^j      lateral_mix(rule="additive")
     z_i^j    <- U_i^j z_i^j    (U_i^j learned, initialised to I)        adapt
@@ -136,7 +137,7 @@ def p_schedule(
     """The target's independence ``p`` after ``step`` of ``total_steps`` environment steps.
 
     Linear from ``p_start`` to 1 over the first ``ramp_fraction`` of training, then 1, at
-    which point the sources are no longer evaluated (SPEC §4). ``ramp_fraction = 0`` gives
+    which point the sources are no longer evaluated (docs/spec.md §4). ``ramp_fraction = 0`` gives
     ``p = 1`` from the start (no transfer).
     """
     if ramp_fraction <= 0.0:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Hopper -> Hopper fine-tuning step-size probes (issue 17, session 13; docs/transfer_study.md):
+# Hopper -> Hopper fine-tuning step-size probes (2026-12-16; docs/transfer_study.md):
 # one seed each, 51k steps, 4 envs, the zoo's paper Hopper as the start (as transfer-controls' init).
 set -eu
 T=.venv/bin/turret
