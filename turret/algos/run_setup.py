@@ -5,6 +5,7 @@ checkpointed training state that lets a resumed run continue bit for bit."""
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import math
 from typing import Any
@@ -17,7 +18,7 @@ from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
 from turret.algos.policy import EnvInfo, MethodSpec, Policy
 from turret.algos.vec_env import VecEnv, make_env
-from turret.errors import ConfigError
+from turret.errors import CheckpointError, ConfigError
 from turret.persist.config import RunConfig, to_dict
 from turret.persist.provenance import code_version
 
@@ -38,7 +39,7 @@ def initialise_policy(
         ConfigError: the method cannot be initialised from another policy.
         CheckpointError: the source is missing, not a structured policy, or nothing fits.
     """
-    from turret.algos.loading import load_policy, resolve_source
+    from turret.algos.loading import load_policy, resolve_source, source_record
 
     if not hasattr(policy, "initialise_from"):
         raise ConfigError(
@@ -60,8 +61,11 @@ def initialise_policy(
         "initialised from %s: %d tensors copied, %d fresh", source, len(report["copied"]),
         len(report["fresh"]),
     )  # fmt: skip
+    resolved = source_record(source)
     return {
         "source": source,
+        "source_entry": resolved["entry"],
+        "source_tensors_sha256": resolved["tensors_sha256"],
         "source_env": meta.get("env", {}).get("env_id"),
         "source_method": meta.get("method"),
         "source_global_step": meta.get("global_step"),
@@ -189,13 +193,112 @@ def effective_run(cfg: RunConfig, model_cfg: Any) -> RunConfig:
 
 
 def run_config_dict(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[dict, dict]:
-    """``(config.json content, the part of it that must match on resume)``."""
+    """``(config.json content, the part of it that must match on resume)``.
+
+    ``config.json`` records what each source resolved to (``resolved_sources``). On
+    resume, the part to match names each source as the saved run does where both names
+    mean the same policy (``align_sources``).
+
+    Raises:
+        ConfigError / CheckpointError: on resume, a source now means another policy.
+    """
+    full, compare = _config_dicts(cfg, spec, model_cfg)
+    saved = _saved_config(cfg) if cfg.resume else None
+    if saved is not None:
+        try:
+            compare = align_sources(compare, saved)
+        except (ConfigError, CheckpointError) as e:
+            raise type(e)(f"--resume {cfg.resolved_run_dir}: {e}") from None
+    return full, compare
+
+
+def _config_dicts(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> tuple[dict, dict]:
     run = to_dict(effective_run(cfg, model_cfg))
     model = to_dict(model_cfg)
     compare = {"run": {k: v for k, v in run.items() if k not in RunConfig.EXECUTION_FIELDS}}
     compare["model"] = model
     full = {"run": run, "method": spec.name, "obs_mode": spec.obs_mode, "model": model}
+    full["resolved_sources"] = source_records(cfg, model_cfg)
     return {**full, "code_version": code_version()}, compare
+
+
+def source_records(cfg: RunConfig, model_cfg: Any) -> dict[str, dict[str, Any]]:
+    """``{source name: turret.algos.loading.source_record(name)}`` of the run's
+    ``--init-from`` and its method's sources: the zoo entry or directory each resolves to
+    now, with its checksum."""
+    from turret.algos.loading import source_record
+
+    names = [cfg.init_from, *(getattr(model_cfg, "sources", None) or ())]
+    return {name: source_record(name) for name in dict.fromkeys(filter(None, names))}
+
+
+def align_sources(compare: dict[str, Any], saved: dict[str, Any]) -> dict[str, Any]:
+    """``compare`` (``run_config_dict``'s) with each source (``run.init_from``,
+    ``model.sources``) renamed to the saved run's name for it where both mean the same
+    policy: ``Hopper-paper1m`` continues a run saved as ``Hopper`` before that name moved on
+    (``turret.algos.loading.recorded_source``). Names that differ otherwise stay, for the
+    comparison to report.
+
+    Raises:
+        ConfigError: a zoo name of the saved run now means another policy than it did.
+        CheckpointError: no zoo entry holds the weights the saved run recorded.
+    """
+    records = saved.get("resolved_sources")  # None: saved before runs recorded them
+    old = saved.get("compare") or {}
+    out = {**compare, "run": dict(compare["run"]), "model": dict(compare["model"])}
+    mine, theirs = out["run"].get("init_from"), old.get("run", {}).get("init_from")
+    if mine and theirs:
+        out["run"]["init_from"] = _aligned(mine, theirs, records)
+    mine, theirs = out["model"].get("sources"), old.get("model", {}).get("sources")
+    if mine and theirs and len(mine) == len(theirs):
+        pairs = zip(mine, theirs, strict=True)
+        out["model"]["sources"] = [_aligned(a, b, records) for a, b in pairs]
+    return out
+
+
+def _aligned(name: str, saved_name: str, records: dict[str, Any] | None) -> str:
+    """``saved_name`` if it meant the policy ``name`` means now, else ``name``."""
+    from turret.algos.loading import recorded_source, source_record, zoo_names
+
+    record = None if records is None else records.get(saved_name)
+    if name == saved_name and (
+        not _is_zoo_name(name) or (record is None and name not in zoo_names())
+    ):
+        return name  # a run directory, or an entry named before records: as it always was
+    try:
+        now = source_record(name)
+        meant = recorded_source(saved_name, record)
+    except CheckpointError:
+        if name == saved_name:
+            raise
+        return name
+    if now["tensors_sha256"] == meant["tensors_sha256"] and now["zoo"] == meant["zoo"]:
+        return saved_name
+    if name == saved_name:
+        raise ConfigError(
+            f"source {name!r}: this run started from zoo entry {meant['entry']!r}, and the name "
+            f"now means {now['entry']!r} (docs/zoo.md); pass {meant['entry']!r} for it to "
+            "continue from the policy it started from"
+        )
+    return name
+
+
+def _is_zoo_name(name: str) -> bool:
+    from pathlib import Path
+
+    from turret.algos.loading import ZOO_DIR, zoo_names
+
+    return not Path(name).is_dir() and (name in zoo_names() or (ZOO_DIR / name).is_dir())
+
+
+def _saved_config(cfg: RunConfig) -> dict[str, Any] | None:
+    """The run directory's ``config.json``, or None (none, or not JSON: the comparison
+    that follows names the problem)."""
+    path = cfg.resolved_run_dir / "config.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def saved_config_defaults(model_cfg: Any) -> dict:
@@ -212,11 +315,18 @@ def check_same_run(cfg: RunConfig, model_cfg: Any, what: str, advice: str) -> No
     ``--resume`` checks it, without building envs or networks.
 
     Raises:
-        CheckpointError: the saved ``config.json`` is not valid JSON.
+        CheckpointError: the saved ``config.json`` is not valid JSON, or no zoo entry holds
+            the weights it recorded for a source.
     """
     from turret.algos.policy import get_method
     from turret.persist.run_dir import check_same_config
 
-    _, compare = run_config_dict(cfg, get_method(cfg.method), model_cfg)
+    _, compare = _config_dicts(cfg, get_method(cfg.method), model_cfg)
+    saved = _saved_config(cfg)
+    if saved is not None:
+        try:
+            compare = align_sources(compare, saved)
+        except (ConfigError, CheckpointError) as e:
+            raise type(e)(f"{what}:\n  {e}\n{advice}") from None
     config_path = cfg.resolved_run_dir / "config.json"
     check_same_config(config_path, compare, saved_config_defaults(model_cfg), what, advice)

@@ -1,34 +1,45 @@
 """The zoo: small trained source policies shipped inside the package (``turret/zoo``).
 
-Each entry is a folder named after its robot holding ``model.safetensors`` + ``model.json``
-(the policy, its normaliser and config, as every run writes them), ``metrics.csv`` (its
-learning curve) and ``zoo.json`` (how it was trained and where it got). Transfer takes
-an entry by name: ``turret transfer --source Centipede-4 ...``.
+Each entry is a folder holding ``model.safetensors`` + ``model.json`` (the policy, its
+normaliser and config, as every run writes them), ``metrics.csv`` (its learning curve),
+``zoo.json`` (how it was trained, its evaluation, the robots it drives) and ``card.md``
+(its model card, written from ``zoo.json`` by ``turret.experiments.zoo_card``). An entry's
+folder name describes it (``Hopper-pjl2m-tkl``); the plain robot names (``Hopper``) name
+each robot's recommended entry (``turret/zoo/names.json``, docs/zoo.md). Transfer takes
+either: ``turret transfer --source Centipede-6 ...``.
 
-Refresh an entry from a finished (or partly trained) run directory:
+Add or refresh an entry from a finished (or partly trained) run directory, evaluate it
+and write its card; re-evaluate entries; rewrite every card from its ``zoo.json``:
 
     python -m turret.experiments.zoo RUN_DIR NAME
+    python -m turret.experiments.zoo --evaluate NAME [NAME ...]
+    python -m turret.experiments.zoo --cards
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
+import datetime
 import json
 import shutil
-import sys
 from pathlib import Path
 from typing import Any
 
-from turret.algos.loading import ZOO_DIR, source_meta
+from turret.algos.loading import ZOO_DIR, source_meta, zoo_names
 from turret.analysis.metrics import final_return, read_curve
-from turret.errors import CheckpointError
+from turret.errors import CheckpointError, ConfigError
 from turret.persist.config import PPOConfig, field_defaults
 
 _FILES = ("model.safetensors", "model.json", "metrics.csv")
 
+#: Episodes of each evaluation (one per env) and the first env's seed (``turret eval``'s).
+EVAL_EPISODES = 16
+EVAL_SEED = 12345
+
 
 def list_zoo() -> list[dict[str, Any]]:
-    """One dict per shipped policy (name, env, method, steps, final return, command)."""
+    """Every entry's ``zoo.json`` (name, env, method, steps, command, evaluation...), by name."""
     if not ZOO_DIR.is_dir():
         return []
     return [
@@ -36,6 +47,78 @@ def list_zoo() -> list[dict[str, Any]]:
         for d in sorted(ZOO_DIR.iterdir())
         if (d / "zoo.json").is_file()
     ]
+
+
+def recommended() -> dict[str, str]:
+    """``{plain robot name: the entry it names}``: the zoo's recommended source per robot."""
+    return {name: alias["entry"] for name, alias in zoo_names().items()}
+
+
+def zoo_entry(name: str) -> dict[str, Any]:
+    """The ``zoo.json`` of an entry, by its folder name or a plain robot name.
+
+    Raises:
+        ConfigError: no such entry.
+    """
+    entry = recommended().get(name, name)
+    path = ZOO_DIR / entry / "zoo.json"
+    if not path.is_file():
+        known = ", ".join(recommended())
+        raise ConfigError(
+            f"no zoo entry {name!r}; the robots' names are {known} (`turret zoo --all` lists "
+            "every entry)"
+        )
+    return json.loads(path.read_text())
+
+
+def table_lines(every: bool = False) -> list[str]:
+    """What ``turret zoo`` prints: each robot's recommended entry with its evaluation, or
+    with ``every`` every entry (the ``named`` column: the robot name that names it)."""
+    if every:
+        header = ("name", "env", "method", "preset", "decoder", "steps", "mean action")
+        header, rows, numbers = (*header, "sampled", "named"), _every_rows(), range(5, 8)
+    else:
+        header = ("name", "entry", "steps", "mean action", "sampled", "drives")
+        rows, numbers = _recommended_rows(), range(2, 6)
+    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
+    lines = [
+        "  ".join(c.rjust(w) if i in numbers else c.ljust(w) for i, (c, w) in enumerate(cells))
+        for cells in (zip(row, widths, strict=True) for row in (header, *rows))
+    ]
+    lines = [line.rstrip() for line in lines]
+    lines.append(f"return: mean ± std of {EVAL_EPISODES} episodes on its own robot")
+    if not every:
+        more = len(list_zoo()) - len(rows)
+        lines.append(f"{more} more (older sources, the baselines'): turret zoo --all")
+    return [*lines, "a model card: turret zoo NAME"]
+
+
+def _every_rows() -> list[tuple[str, ...]]:
+    named = {entry: plain for plain, entry in recommended().items()}
+    rows = []
+    for e in list_zoo():
+        decoder = e.get("action_decoder") or ("global" if e.get("preset") else "-")
+        network = (e["method"], e.get("preset") or "-", decoder)
+        returns = (_returns(e, "deterministic"), _returns(e, "sampled"))
+        rows.append((e["name"], e["env"], *network, f"{e['steps']:,}", *returns))
+        rows[-1] += (named.get(e["name"], ""),)
+    return rows
+
+
+def _recommended_rows() -> list[tuple[str, ...]]:
+    rows = []
+    for plain in recommended():
+        e = zoo_entry(plain)
+        returns = (_returns(e, "deterministic"), _returns(e, "sampled"))
+        drives = len(e.get("drives") or [])
+        drives_text = f"{drives} robots" if drives > 1 else "its own"
+        rows.append((plain, e["name"], f"{e['steps'] / 1e6:.1f}M", *returns, drives_text))
+    return rows
+
+
+def _returns(entry: dict[str, Any], mode: str) -> str:
+    ev = entry.get("eval")
+    return f"{ev[mode]['mean']:.1f} ± {ev[mode]['std']:.1f}" if ev else "-"
 
 
 def ppo_flags(ppo: dict[str, Any]) -> str:
@@ -86,7 +169,8 @@ def network_decoder(meta: dict[str, Any]) -> str | None:
 
 
 def export_run(run_dir: str | Path, name: str) -> Path:
-    """Copies a run's policy and learning curve into the zoo as ``name``."""
+    """Copies a run's policy and learning curve into the zoo as ``name`` (its ``zoo.json``
+    without evaluation: ``evaluate_entry`` adds it)."""
     run_dir = Path(run_dir)
     missing = [f for f in _FILES if not (run_dir / f).is_file()]
     if missing:
@@ -136,7 +220,120 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     return dest
 
 
+def evaluate_entry(name: str, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict:
+    """The evaluation a card shows: ``episodes`` whole episodes of the entry on its own
+    robot with the mean action (``deterministic``) and ``episodes`` more sampling actions
+    (``sampled``, torch seeded with ``seed``), the envs seeded from ``seed`` (env ``i``:
+    ``seed + i``); one torch thread, so that the numbers repeat bit for bit on a CPU.
+
+    Returns:
+        ``{"episodes", "seed", "tensors_sha256", "deterministic": {"mean", "std", "returns",
+        "mean_length"}, "sampled": {...}, "command", "date", "code_version"}``.
+    """
+    import numpy as np
+    import torch
+
+    from turret.algos.evaluate import evaluate_episodes
+    from turret.algos.loading import load_policy
+    from turret.persist.provenance import code_version
+
+    policy, meta = load_policy(ZOO_DIR / name)
+    env = meta["env"]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {"episodes": episodes, "seed": seed}
+    out["tensors_sha256"] = meta.get("tensors_sha256")
+    try:
+        for mode in ("deterministic", "sampled"):
+            torch.manual_seed(seed)
+            result = evaluate_episodes(
+                policy, env["env_id"], env["obs_mode"], episodes, seed,
+                mode == "deterministic", env.get("env_kwargs") or {},
+            )  # fmt: skip
+            returns = [round(float(r), 2) for r in result["return"]]
+            out[mode] = {
+                "mean": round(float(np.mean(returns)), 1),
+                "std": round(float(np.std(returns)), 1),
+                "returns": returns,
+                "mean_length": round(float(np.mean(result["length"])), 1),
+            }
+    finally:
+        torch.set_num_threads(threads)
+    out["command"] = f"python -m turret.experiments.zoo --evaluate {name}"
+    out["date"] = datetime.date.today().isoformat()
+    out["code_version"] = code_version()
+    return out
+
+
+def robots_driven(name: str) -> list[str]:
+    """The built-in robots the entry acts on with its own weights: its own, and every other
+    robot its method rebinds it to (``for_morphology``: a per-joint TURRET policy on any
+    graph, a NerveNet on robots of the node and edge types it knows)."""
+    import warnings
+
+    from turret.algos.loading import load_policy
+    from turret.algos.vec_env import make_env
+    from turret.envs.registry import list_robots
+
+    policy, meta = load_policy(ZOO_DIR / name)
+    own = meta["env"]["env_id"]
+    drives = [own]
+    if not hasattr(policy, "for_morphology"):
+        return drives
+    for robot, _ in list_robots():
+        if robot == own:
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = make_env(robot, "graph")
+        try:
+            policy.for_morphology(env.unwrapped.morphology)
+            drives.append(robot)
+        except ConfigError:
+            pass
+        finally:
+            env.close()
+    return drives
+
+
+def refresh_entry(name: str) -> Path:
+    """Evaluates ``name``, finds the robots it drives, stores both in its ``zoo.json`` and
+    writes its ``card.md``; returns the card's path."""
+    path = ZOO_DIR / name / "zoo.json"
+    entry = json.loads(path.read_text())
+    entry["eval"] = evaluate_entry(name)
+    entry["drives"] = robots_driven(name)
+    path.write_text(json.dumps(entry, indent=2) + "\n")
+    return write_card(name)
+
+
+def write_card(name: str) -> Path:
+    """Writes the entry's ``card.md`` from its ``zoo.json``; returns its path."""
+    from turret.experiments.zoo_card import card_markdown
+
+    card = ZOO_DIR / name / "card.md"
+    card.write_text(card_markdown(zoo_entry(name)))
+    return card
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m turret.experiments.zoo")
+    parser.add_argument("run_and_name", nargs="*", help="RUN_DIR NAME: export a run as NAME")
+    parser.add_argument("--evaluate", nargs="+", metavar="NAME", help="re-evaluate entries")
+    parser.add_argument("--cards", action="store_true", help="rewrite every card.md")
+    args = parser.parse_args(argv)
+    if args.run_and_name:
+        if len(args.run_and_name) != 2:
+            parser.error("export takes RUN_DIR NAME")
+        run_dir, name = args.run_and_name
+        export_run(run_dir, name)
+        print(refresh_entry(name))
+    for name in args.evaluate or []:
+        print(refresh_entry(name))
+    if args.cards:
+        for entry in list_zoo():
+            print(write_card(entry["name"]))
+
+
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
-        sys.exit("usage: python -m turret.experiments.zoo RUN_DIR NAME")
-    print(export_run(sys.argv[1], sys.argv[2]))
+    main()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from turret.algos.loading import resolve_source
+from turret.algos.loading import resolve_source, source_record
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.errors import CheckpointError, ConfigError
 from turret.nn.structured import TurretPolicy, make_turret_policy
@@ -60,8 +60,8 @@ def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> N
             f"source {name!r} cannot be mixed into the target: {'; '.join(problems)}. Train the "
             "target with the same --model.out-hidden / --model.s-emb-dim / --model.action-decoder "
             "as the sources (in Python: TransferConfig.target; the default lean network has the "
-            "per_joint_local decoder, the zoo's Centipede-4/-6/Hopper/HalfCheetah/Ant the global "
-            "one), or pick sources with matching sizes."
+            "per_joint_local decoder, as the zoo's recommended entries; its ROBOT-paper1m "
+            "entries have the global one), or pick sources with matching sizes."
         )
 
 
@@ -84,7 +84,13 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
     policy = TransferPolicy(target, sources, names, cfg, env_info.env_id, env_info.env_kwargs)
     if cfg.init_target:
         i = nearest_source([s.log_std.numel() for s in sources], target.log_std.numel())
-        policy.init_report = {"source": cfg.sources[i], **target.initialise_from(sources[i])}
+        resolved = source_record(cfg.sources[i])
+        policy.init_report = {
+            "source": cfg.sources[i],
+            "source_entry": resolved["entry"],
+            "source_tensors_sha256": resolved["tensors_sha256"],
+            **target.initialise_from(sources[i]),
+        }
         log.info(
             "the target starts as %s (%d actions, the target %d): %d tensors copied, %d fresh",
             cfg.sources[i], sources[i].log_std.numel(), target.log_std.numel(),
