@@ -93,9 +93,9 @@ def test_eval_takes_a_zoo_name_and_matches_the_evaluation_by_path(capsys):
     from turret.experiments.zoo import ZOO_DIR
 
     args = ["--episodes", "1", "--seed", "3", "--env-kwargs", '{"max_episode_steps": 50}']
-    main(["eval", "--run", "Hopper", *args])
+    main(["eval", "--run", "Hopper-paper1m", *args])
     by_name = capsys.readouterr().out
-    main(["eval", "--run", str(ZOO_DIR / "Hopper"), *args])
+    main(["eval", "--run", str(ZOO_DIR / "Hopper-paper1m"), *args])
     assert "return over 1 episodes" in by_name and by_name == capsys.readouterr().out
 
 
@@ -128,7 +128,7 @@ def test_eval_std_scale_samples_with_a_scaled_std(capsys):
     "flags, message",
     [
         (["--env", "Hoper"], "unknown env id 'Hoper'"),
-        (["--method", "mlp"], "unknown method 'mlp'; known methods: cat, nervenet, ppo, snowflake"),
+        (["--method", "mpl"], "unknown method 'mpl'; known methods: cat, mlp (= ppo), nerv"),
         (["--method", "cat"], "method 'cat' transfers from trained sources: run `turret transfer"),
         (["--total-timesteps", "0"], "--total-timesteps must be positive"),
         (["--total-timesteps", "-5"], "--total-timesteps must be positive"),

@@ -3,8 +3,8 @@
 Layers, lowest first: ``errors``; ``persist`` (configs, run directories, checkpoints,
 provenance); ``envs``; ``algos`` (PPO, the method registry, ``load_policy``); ``nn`` (the
 networks register their methods with ``algos``); ``transfer`` and ``analysis``;
-``experiments`` (zoo, demo, controls: orchestration); ``cli``. Imports inside functions
-count too.
+``experiments`` (zoo, demo, controls: orchestration); ``api`` (``turret.load``,
+``turret.train``, ``turret.transfer``); ``cli``. Imports inside functions count too.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import turret
 ROOT = Path(turret.__file__).parent
 RANK = {
     "errors": 0, "persist": 1, "envs": 2, "algos": 3, "nn": 4, "transfer": 5, "analysis": 5,
-    "experiments": 6, "cli": 7, "__init__": 7,
+    "experiments": 6, "api": 7, "cli": 8, "__init__": 8,
 }  # fmt: skip
 
 

@@ -258,10 +258,11 @@ def test_cli_configures_each_method_with_its_own_flags(tmp_path, capsys):
           "--init-from", str(tmp_path / "snow"), "--run-dir", str(tmp_path / "ft")])  # fmt: skip
     report = json.loads((tmp_path / "ft" / "init_from.json").read_text())
     assert report["fresh"] == [] and report["source_method"] == "snowflake"
+    # Snowflake's options are NerveNet's (--snowflake.* is their deprecated spelling)
     with pytest.raises(SystemExit):
-        main([*common, "--method", "snowflake", "--nervenet.propagation-steps", "3",
+        main([*common, "--method", "snowflake", "--swat.layers", "3",
               "--run-dir", str(tmp_path / "bad")])  # fmt: skip
-    assert "--nervenet.* configure another method's network" in capsys.readouterr().err
+    assert "--swat.* configure another method's network" in capsys.readouterr().err
 
 
 def test_eval_on_another_robot_is_zero_shot_with_the_same_weights(tmp_path, capsys):

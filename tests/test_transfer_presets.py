@@ -263,7 +263,8 @@ def test_every_transfer_option_of_the_command_reaches_the_config():
         "preset": "paper", "weighting": "performance", "p_start": 0.3, "p_ramp_fraction": 0.2,
         "omega_temperature": 0.5, "omega_distance": "relative", "mix_output": True,
         "lateral": "additive", "adapters": True, "learn_p": True, "init_target": True,
-        "own_robot_kl": 0.02, "new_robot_std_scale": 0.5,
+        "own_robot_kl": 0.02, "new_robot_std_scale": 0.5, "eps": 1e-6, "perf_episodes": 2,
+        "perf_max_steps": 50, "perf_temperature": 0.5,
     }  # fmt: skip
     model = StructuredConfig(hidden=16)
     cfg = transfer_config(TransferCommand(env="Hopper", source=("a", "b"), model=model, **given))

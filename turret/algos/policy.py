@@ -16,7 +16,8 @@ defines ``auxiliary_loss(obs [B, ...]) -> Tensor | None`` has that scalar added 
 minibatch's PPO loss, right after ``evaluate_actions`` on the same ``obs`` (CAT's losses).
 
 Methods are registered by name with ``register_method(MethodSpec(...))``; ``get_method``
-finds them (see ``BUILTIN_METHOD_MODULES``).
+finds them (see ``BUILTIN_METHOD_MODULES``), also by another name (``METHOD_ALIASES``:
+``mlp`` is the MLP baseline, whose name in configs and run directories is ``ppo``).
 """
 
 from __future__ import annotations
@@ -100,6 +101,10 @@ class MethodSpec:
 
 _METHODS: dict[str, MethodSpec] = {}
 
+#: Other names of registered methods -> their names. The MLP baseline trains with PPO as
+#: every method does, so ``mlp`` names it; ``ppo`` stays its name in saved configs.
+METHOD_ALIASES: dict[str, str] = {"mlp": "ppo"}
+
 
 def register_method(spec: MethodSpec, *, overwrite: bool = False) -> MethodSpec:
     """Makes ``spec`` available to ``get_method(spec.name)``; returns it."""
@@ -123,16 +128,18 @@ def list_methods() -> list[str]:
 
 
 def get_method(name: str) -> MethodSpec:
-    """The registered method called ``name``.
+    """The registered method called ``name`` (or an alias of it: ``METHOD_ALIASES``).
 
     Raises:
         ConfigError: no method of that name; the message lists the known ones.
     """
     _import_builtins()
-    if name not in _METHODS:
-        known = ", ".join(sorted(_METHODS)) or "(none)"
-        raise ConfigError(f"unknown method {name!r}; known methods: {known}")
-    return _METHODS[name]
+    spec = _METHODS.get(METHOD_ALIASES.get(name, name))
+    if spec is None:
+        aliases = {target: alias for alias, target in METHOD_ALIASES.items()}
+        names = sorted(f"{aliases[n]} (= {n})" if n in aliases else n for n in _METHODS)
+        raise ConfigError(f"unknown method {name!r}; known methods: {', '.join(names) or '-'}")
+    return spec
 
 
 def evaluate_actions(

@@ -17,25 +17,34 @@ class ExperimentConfig:
     """``turret experiment NAME --scale smoke|local|paper [--backend local|ray]``."""
 
     name: tyro.conf.Positional[str]
-    """Experiment: the paper's size-transfer, morphology-transfer, ablations, many-sources, large-agents; the project's baselines, baseline-sources, baseline-finetune, cat-transfer, transfer-controls, transfer-study, transfer-study-c12, morphology-study, turret-sources (turret/experiments/specs/NAME.toml, docs/experiments.md); or the path of a spec .toml."""
+    """A shipped experiment (turret/experiments/specs/NAME.toml, docs/experiments.md) or the
+    path of a spec .toml."""
     scale: Literal["smoke", "local", "paper"] = "smoke"
-    """smoke: minutes (CI-sized); local: fits this machine (hours to days); paper: the paper's protocol (5 seeds x 10M steps; a cluster)."""
+    """smoke: minutes (CI-sized); local: fits this machine (hours to days); paper: the
+    paper's protocol (5 seeds x 10M steps; a cluster)."""
     backend: Literal["local", "ray"] = "local"
-    """local: a pool of worker processes on this machine; ray: Ray tasks (a local Ray instance, or the cluster at --ray-address)."""
+    """local: a pool of worker processes on this machine; ray: Ray tasks (a local Ray
+    instance, or the cluster at --ray-address)."""
     ray_address: str | None = None
-    """Address of a running Ray cluster (`ray start --head` prints it; "auto" finds a local one). Default: start a Ray instance on this machine."""
+    """Address of a running Ray cluster (`ray start --head` prints it; "auto" finds a local
+    one). Default: start a Ray instance on this machine."""
     out: Path | None = None
-    """Grid directory (default: runs/experiments/NAME/SCALE). Runs already there are resumed or skipped."""
+    """Grid directory (default: runs/experiments/NAME/SCALE). Runs already there are
+    resumed or skipped."""
     workers: int | None = None
-    """Runs trained at a time (default: one per CPU core; with --ray-address: as many as the cluster schedules)."""
+    """Runs trained at a time (default: one per CPU core; with --ray-address: as many as
+    the cluster schedules)."""
     device: Literal["cpu", "cuda", "auto"] | None = None
-    """Where every run's networks train (see `turret train --help`); default: the spec's (cpu)."""
+    """Where every run's networks train (see `turret train --help`); default: the spec's
+    (cpu)."""
     tasks: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """Run only this target robot of the spec (repeat the flag for several; default: all)."""
     methods: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Run only this method label of the spec (repeat the flag for several; default: all): a part of a grid now, the rest later into the same --out."""
+    """Run only this method label of the spec (repeat the flag for several; default: all):
+    a part of a grid now, the rest later into the same --out."""
     seeds: Annotated[tuple[int, ...], tyro.conf.UseAppendAction] = ()
-    """Run only this seed (repeat the flag for several; default: the scale's). A seed the scale does not list adds runs with that seed, configured as its others (more seeds for a tighter CI)."""
+    """Run only this seed (repeat the flag for several; default: the scale's). A seed the
+    scale does not list adds runs with that seed, configured as its others."""
     dry_run: bool = False
     """List the planned runs and their state (new, partial, finished) without training."""
 
@@ -71,6 +80,15 @@ def select(
     ]
 
 
+def experiment_options(argv: list[str] | None = None) -> type:
+    """The options of ``turret experiment``; ``NAME``'s help lists the shipped specs."""
+    from turret.cli.options import Flag, field_help, options
+    from turret.experiments.spec import list_specs
+
+    shipped = field_help(ExperimentConfig)["name"] + " Shipped: " + ", ".join(list_specs()) + "."
+    return options(ExperimentConfig, {"name": Flag(help=shipped)})
+
+
 def experiment_command(cfg: ExperimentConfig) -> None:
     """Run one of the paper's experiment families as a grid of resumable runs."""
     from tqdm import tqdm
@@ -99,6 +117,10 @@ def experiment_command(cfg: ExperimentConfig) -> None:
     if cfg.dry_run:
         for r in runs:
             print(f"  {states[r.key]:<8} {r.key}  ({r.run.method}, {r.total_steps:,} steps)")
+        to_make = {c.path: c for r in runs if states[r.key] != "finished" for c in r.controls}
+        for c in to_make.values():
+            if not (Path(c.path) / "model.json").is_file():
+                print(f"  control  {c.path}  (to make: an untrained copy of {c.like})")
         return
     # The whole grid, also when a part runs; an extra seed only with the runs asked of it.
     asked = {r.key for r in runs}
@@ -136,7 +158,9 @@ def experiment_command(cfg: ExperimentConfig) -> None:
     if waiting:
         print(f"not started after the stop: {len(waiting)} runs", file=sys.stderr)
     unfinished = len(failed) + len(stopped) + len(waiting)
-    print(f"{len(results) - unfinished}/{len(runs)} runs finished; report: turret report {out}")
+    print(
+        f"{len(results) - unfinished}/{len(runs)} runs finished; report: turret report --run {out}"
+    )
     if unfinished:
         print("rerun the same command to retry or continue the others", file=sys.stderr)
         sys.exit(1)
@@ -144,20 +168,29 @@ def experiment_command(cfg: ExperimentConfig) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class ReportConfig:
-    """``turret report DIR``."""
+    """``turret report --run DIR``."""
 
-    dir: tyro.conf.Positional[Path]
+    run: Path
     """A grid directory of `turret experiment` (or any directory holding run directories)."""
     out: Path | None = None
-    """Where report.md and its figures go (default: DIR/report)."""
+    """Where report.md and its figures go (default: RUN/report)."""
     threshold: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """TASK=RETURN: the return whose time to reach is reported for TASK (default: the from-scratch method's mean final return); repeatable."""
+    """TASK=RETURN: the return whose time to reach is reported for TASK (default: the
+    from-scratch method's mean final return); repeatable."""
     include: Annotated[tuple[Path, ...], tyro.conf.UseAppendAction] = ()
-    """Another directory whose runs join the report, e.g. another grid's from-scratch runs on the same robot; repeatable."""
+    """Another directory whose runs join the report, e.g. another grid's from-scratch runs
+    on the same robot; repeatable."""
     budget: int | None = None
-    """Cut every learning curve at this many env steps, so runs trained for different budgets are compared at the same one (default: each run's whole curve)."""
+    """Cut every learning curve at this many env steps, so runs trained for different
+    budgets are compared at the same one (default: each run's whole curve)."""
     scratch: str | None = None
-    """Label of the from-scratch reference for the transfer ratio and the default threshold (default: the grid's)."""
+    """Label of the from-scratch reference for the transfer ratio and the default threshold
+    (default: the grid's)."""
+    methods: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """Report only this method label (repeatable; default: every label found)."""
+    smooth: int = 1
+    """Plot the curves as moving averages over this many updates (1: none); the statistics
+    are never smoothed, and the report's caption says what was."""
 
 
 def report_command(cfg: ReportConfig) -> None:
@@ -173,6 +206,8 @@ def report_command(cfg: ReportConfig) -> None:
             sep = ""
         if not sep:
             raise ConfigError(f"--threshold wants TASK=RETURN, e.g. Centipede-12=500, got {item!r}")
-    path = write_report(cfg.dir, cfg.out, thresholds, cfg.include, cfg.budget, cfg.scratch)
+    path = write_report(
+        cfg.run, cfg.out, thresholds, cfg.include, cfg.budget, cfg.scratch, cfg.methods, cfg.smooth
+    )
     print(path.read_text())
     print(f"wrote {path}")

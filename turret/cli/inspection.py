@@ -25,28 +25,25 @@ class EvalConfig:
     stochastic: bool = False
     """Sample actions instead of taking the distribution's mean."""
     std_scale: float = 1.0
-    """With --stochastic: sample with the policy's std times this (what a start with `--init-std-scale` samples first; docs/transfer.md)."""
+    """With --stochastic: sample with the policy's std times this (what a start with
+    `--init-std-scale` samples first; docs/transfer.md)."""
     env: str | None = None
     """Evaluate on this env instead of the one the policy was trained on."""
     env_kwargs: str | None = None
-    """Env constructor arguments as a JSON object (default: those of training, unless --env names another env)."""
+    """Env constructor arguments as a JSON object (default: those of training, unless --env
+    names another env)."""
 
 
 def eval_command(cfg: EvalConfig) -> None:
     """Evaluate a trained policy and print the mean and std of its return."""
     import numpy as np
 
+    from turret import api
     from turret.algos.evaluate import evaluate_episodes
-    from turret.algos.loading import load_policy, resolve_source
     from turret.persist.config import parse_env_kwargs
 
-    policy, meta = load_policy(cfg.run if cfg.run.exists() else resolve_source(str(cfg.run)))
-    env_id = cfg.env or meta["env"]["env_id"]
-    if env_id != meta["env"]["env_id"] and hasattr(policy, "for_morphology"):
-        import turret  # zero-shot on another robot: a per-type policy (NerveNet) rebinds
-
-        with_kwargs = parse_env_kwargs(cfg.env_kwargs) if cfg.env_kwargs else {}
-        policy = policy.for_morphology(turret.make(env_id, **with_kwargs).unwrapped.morphology)
+    env_kwargs = None if cfg.env_kwargs is None else parse_env_kwargs(cfg.env_kwargs)
+    agent = api.load(cfg.run, cfg.env, env_kwargs=env_kwargs)
     if cfg.std_scale != 1.0:
         from turret.algos.run_setup import scale_start_std
 
@@ -55,21 +52,18 @@ def eval_command(cfg: EvalConfig) -> None:
                 f"--std-scale {cfg.std_scale:g}: needs --stochastic (the mean action has no "
                 "std) and a positive value"
             )
-        print(f"std {scale_start_std(policy, cfg.std_scale)}")
-    if cfg.env_kwargs is not None:
-        env_kwargs = parse_env_kwargs(cfg.env_kwargs)
-    else:
-        same_env = env_id == meta["env"]["env_id"]
-        env_kwargs = meta["env"].get("env_kwargs", {}) if same_env else {}
+        print(f"std {scale_start_std(agent.policy, cfg.std_scale)}")
     result = evaluate_episodes(
-        policy,
-        env_id,
-        meta["env"]["obs_mode"],
+        agent.policy,
+        agent.env_id,
+        agent.obs_mode,
         cfg.episodes,
         cfg.seed,
         not cfg.stochastic,
-        env_kwargs,
+        agent.env_kwargs,
     )
+    meta = agent.meta
+    env_id = agent.env_id
     returns = result["return"]
     print(f"{env_id}: {meta['method']} after {meta.get('global_step', '?')} steps")
     print(
@@ -112,41 +106,30 @@ def robots_command(cfg: RobotsConfig) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class ZooConfig:
-    """``turret zoo``."""
+    """``turret zoo [NAME] [--all]``."""
+
+    name: tyro.conf.Positional[str | None] = None
+    """A zoo name (a robot's, such as Hopper, or an entry's) whose model card to print; omit
+    it to list each robot's recommended source."""
+    all: bool = False
+    """List every entry: the older sources and the baselines' too."""
 
 
 def zoo_command(cfg: ZooConfig) -> None:
-    """List the trained source policies shipped with turret and their final returns."""
-    from turret.experiments.zoo import list_zoo
+    """List the recommended source policy of each robot shipped with turret (--all: every
+    entry), or print one entry's model card."""
+    from turret.experiments.zoo import list_zoo, table_lines, zoo_entry
+    from turret.experiments.zoo_card import card_markdown
 
-    entries = list_zoo()
-    if not entries:
+    if cfg.name is not None:
+        print(card_markdown(zoo_entry(cfg.name)), end="")
+        return
+    if not list_zoo():
         print("the zoo is empty")
         return
-    header = ("name", "env", "method", "preset", "decoder", "steps", "final return")
-    rows = [
-        (
-            e["name"],
-            e["env"],
-            e["method"],
-            e.get("preset") or "-",
-            e.get("action_decoder") or ("global" if e.get("preset") else "-"),
-            f"{e['steps']:,}",
-            f"{e['final_return']:.1f}",
-        )
-        for e in entries
-    ]
-    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
-    for row in (header, *rows):  # text left-aligned, numbers right-aligned
-        cells = [
-            c.ljust(w) if i < 5 else c.rjust(w)
-            for i, (c, w) in enumerate(zip(row, widths, strict=True))
-        ]
-        print(" ".join(cells).rstrip())
-    print(
-        "use one as a source: turret transfer --env TARGET --source NAME ... (method ppo: "
-        "--method cat); fine-tune one: turret train --env TARGET --method METHOD --init-from NAME"
-    )
+    print("\n".join(table_lines(cfg.all)))
+    print("transfer from one: turret transfer --env TARGET --source NAME (an MLP: --method cat)")
+    print("fine-tune one: turret train --env TARGET --init-from NAME")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,7 +145,8 @@ class OmegaConfig:
     max_steps: int = 1000
     """Step cap of the episode."""
     temperature: float | None = None
-    """Weigh the sources at this omega temperature tau instead of the run's own (--omega-temperature, 1 = the paper); the episode's actions stay the run's."""
+    """Weigh the sources at this omega temperature tau instead of the run's own
+    (--omega-temperature, 1 = the paper); the episode's actions stay the run's."""
     distance: Literal["absolute", "relative"] | None = None
     """Weigh the sources with this --omega-distance instead of the run's own."""
 
@@ -198,18 +182,20 @@ def omega_command(cfg: OmegaConfig) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class CurvesConfig:
-    """``turret curves --group LABEL=DIR,DIR ... --out PNG``."""
+    """``turret curves --run LABEL=DIR,DIR ... --out PNG``."""
 
-    group: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    run: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """``LABEL=RUN_DIR[,RUN_DIR...]``: one curve (mean +- std over its runs); repeatable."""
     out: Path = Path("curves.png")
     """PNG to write."""
     title: str = ""
     """Figure title."""
     total_timesteps: int | None = None
-    """Compute the area under the curve up to this step (default: each run's end); jumpstart and final return still use each run's whole curve."""
+    """Compute the area under the curve up to this step (default: each run's end); jumpstart
+    and final return still use each run's whole curve."""
     until_step: int | None = None
-    """Cut every run at this step before plotting and computing all three metrics, to compare runs of different lengths (e.g. unfinished ones) at one budget."""
+    """Cut every run at this step before plotting and computing all three metrics, to
+    compare runs of different lengths (e.g. unfinished ones) at one budget."""
 
 
 def curves_command(cfg: CurvesConfig) -> None:
@@ -218,16 +204,16 @@ def curves_command(cfg: CurvesConfig) -> None:
     from turret.analysis.plots import plot_learning_curves
 
     groups = {}
-    for spec in cfg.group:
+    for spec in cfg.run:
         label, sep, dirs = spec.partition("=")
         if not sep or not dirs:
-            raise ConfigError(f"--group wants LABEL=RUN_DIR[,RUN_DIR...], got {spec!r}")
+            raise ConfigError(f"--run wants LABEL=RUN_DIR[,RUN_DIR...], got {spec!r}")
         groups[label] = [Path(d) for d in dirs.split(",")]
         missing = [str(d) for d in groups[label] if not (d / "metrics.csv").is_file()]
         if missing:
             raise ConfigError(f"no metrics.csv in {', '.join(missing)}")
     if not groups:
-        raise ConfigError("pass at least one --group LABEL=RUN_DIR[,RUN_DIR...]")
+        raise ConfigError("pass at least one --run LABEL=RUN_DIR[,RUN_DIR...]")
     if cfg.until_step is not None:
         if cfg.until_step <= 0:
             raise ConfigError(f"--until-step must be positive, got {cfg.until_step}")

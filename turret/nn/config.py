@@ -43,7 +43,11 @@ class StructuredConfig:
     """Sizes and choices of the structured network (``preset`` fills the fields left unset)."""
 
     preset: Literal["lean", "paper"] = "lean"
-    """Network preset: lean (project default: one G shared by actor and critic, readout PMA directly on P's output; 1.9-3.3x faster to train) or paper (docs/spec.md §3 exactly, as the zoo was trained). Explicit --model.* options override it."""
+    """Network preset: lean (the default: one G shared by actor and critic, readout PMA directly on
+    P's output) or paper (docs/spec.md §3 exactly, as the zoo was trained). Explicit --model.*
+    options override it.
+
+    lean trains 1.9-3.3x faster (docs/structured_policy.md)."""
     shared_representation: bool | None = None
     """One G feeding both the actor's F_out and the value head (default: from preset; lean True, paper False)."""
     hidden: int = 64
@@ -77,7 +81,12 @@ class StructuredConfig:
     s_emb_dim: int = 64
     """Width of the state embedding ``s_emb``."""
     action_decoder: Literal["global", "per_joint", "per_joint_local"] | None = None
-    """How F_out makes the action means: global (the paper: one MLP from s_emb to all A), per_joint (one MLP shared by every joint, on [its node's h_v from P, s_emb], so the network acts on any robot's graph) or per_joint_local (the same on h_v alone, as NerveNet: a joint's action sees only its K-step neighbourhood; docs/structured_policy.md). Default: from preset; lean per_joint_local, paper global."""
+    """How F_out makes the action means: global (the paper's MLP from s_emb to all A actions),
+    per_joint (one MLP for every joint, on [h_v, s_emb]: it acts on any robot) or per_joint_local
+    (on h_v alone, as NerveNet). Default: from preset (lean per_joint_local, paper global).
+
+    h_v is the joint's node state from P; per_joint_local's action sees only its K-step
+    neighbourhood (docs/structured_policy.md)."""
     out_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of ``F_out`` and of the value head (lateral mixing acts on these)."""
     activation: Activation = "tanh"

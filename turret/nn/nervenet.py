@@ -86,7 +86,7 @@ class NerveNetConfig:
 
     @classmethod
     def legacy_defaults(cls) -> dict:
-        """What a saved config without ``output_gain`` (before session 17) stands for: a
+        """What a saved config without ``output_gain`` (saved before it existed) stands for: a
         trained ``F_out`` at 0.01 is today's default, a frozen one at 0.01 is not (so a
         Snowflake run of then is not resumed as if it had today's gain)."""
         d = dataclasses.asdict(cls())
@@ -104,7 +104,11 @@ class NerveNetConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SnowflakeConfig(NerveNetConfig):
-    """Snowflake: NerveNet with everything but the GRU updates frozen."""
+    """Snowflake: NerveNet with everything but the GRU updates frozen.
+
+    Only the default of ``frozen`` differs, so on the command line its options are
+    NerveNet's (``turret train --method snowflake --nervenet.*``).
+    """
 
     frozen: bool = True
     """Keep F_in, the type embeddings, message and output MLPs at their random initialisation (Snowflake); False is NerveNet."""

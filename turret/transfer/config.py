@@ -62,7 +62,12 @@ class TransferConfig:
     """Source policies: run directories of ``turret train --method turret`` or zoo names
     (``turret zoo``). Any number >= 1, of any robots."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
-    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the source nearest in size and trains, no mixing, with the KL-adaptive rate where that source is of the target's own robot and at 0.6 of its std where it is another robot's) or paper (the paper's formula exactly); explicit options override it (docs/transfer.md)."""
+    """Transfer preset: finetune (the default, the transfer study's best: the target starts as the
+    source nearest in size and trains, no mixing) or paper (the paper's formula exactly);
+    explicit options override it (docs/transfer.md).
+
+    finetune trains with the KL-adaptive rate where that source is of the target's own robot, and at
+    0.6 of its std where it is another robot's."""
     weighting: Literal["distance", "performance"] = "distance"
     """``distance``: TURRET's per-state omega from embedding distances. ``performance``:
     the "w/o distance" ablation, omega from each source's mean return on the target."""
@@ -84,13 +89,21 @@ class TransferConfig:
     mix_output: bool | None = None
     """Also mix the action output layer, ``mu = p * mu + (1 - p) * sum_i omega_i mu_i`` (an extension: per joint with ``action_decoder="per_joint"``; with the global decoder the sources need the target's number of actions; default: from preset)."""
     lateral: Literal["convex", "additive"] | None = None
-    """How a layer mixes: ``convex`` z = p z + (1 - p) sum_i omega_i z_i (the paper; the target's own layers get gradients scaled by p); ``additive`` z = z + (1 - p) sum_i omega_i z_i (the target's layers train at full rate from the first update; an extension; default: from preset)."""
+    """How a layer mixes: ``convex`` z = p z + (1 - p) sum_i omega_i z_i (the paper) or ``additive``
+    z = z + (1 - p) sum_i omega_i z_i (an extension; default: from preset).
+
+    Under ``convex`` the target's own layers get gradients scaled by p; under ``additive`` they
+    train at full rate from the first update."""
     adapters: bool | None = None
     """Pass each source's hidden pre-activations through a learned matrix U_i^j, initialised to the identity, before mixing (Progressive Networks, CAT; an extension; default: from preset)."""
     learn_p: bool | None = None
     """p = max(schedule, softmax(theta)_0) with two learned logits theta initialised at (-0.1, 0.01) as in CAT/MIKT (0.47 at the start); the schedule still takes p to 1 and removes the sources (an extension; default: from preset)."""
     init_target: bool | None = None
-    """Start the target network from a source's weights wherever they fit (``--init-from``'s copy: G, hidden layers, per-joint output, normaliser, log-std), from the source whose robot's number of actions is nearest the target's (the first listed on a tie); RUN/init_from.json says what was copied (an extension; default: from preset)."""
+    """Start the target network from the source whose robot's number of actions is nearest the
+    target's (the first listed on a tie), copying its weights wherever they fit;
+    RUN/init_from.json says what was copied (an extension; default: from preset).
+
+    The copy is ``--init-from``'s: G, hidden layers, per-joint output, normaliser, log-std."""
     own_robot_kl: float | None = None
     """KL target of PPO's adaptive learning rate when the target starts as a policy of its own robot (the start's env id and env kwargs are the target's: self-transfer, or training a policy further); PPO's annealed rate wrecks such a start in its first updates, while on a new robot it fine-tunes faster than the adaptive rate (docs/transfer_study.md). 0: PPO's rate on the own robot too. --ppo.adaptive-kl wins where given (default: from preset)."""
     new_robot_std_scale: float | None = None
