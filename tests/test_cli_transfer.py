@@ -13,7 +13,9 @@ import pytest
 from test_transfer import SIZES, SMALL, SMALL_LEAN, _save_source
 
 from turret.algos.ppo import TIME_COLUMNS, train
+from turret.analysis.metrics import EVAL_KEY
 from turret.analysis.omega import rollout_omega
+from turret.analysis.plots import _runs_on_grid
 from turret.cli import main
 from turret.errors import ConfigError
 from turret.experiments.demo import DemoConfig, run_demo
@@ -208,7 +210,7 @@ def test_robots_and_zoo_commands(capsys):
     assert "11 nodes" in out and "body_pitch_1" in out
     main(["robots", "Hopper", "--dot"])
     assert capsys.readouterr().out.startswith('graph "Hopper"')
-    main(["zoo"])
+    main(["zoo", "--all"])
     lines = capsys.readouterr().out.splitlines()
     entries = list_zoo()
     header, rows = lines[0], lines[1 : 1 + len(entries)]
@@ -250,6 +252,14 @@ def test_demo_trains_both_and_reports(tmp_path):
         jump = json.loads((cfg.out_dir / run / "jumpstart.json").read_text())
         label = "TURRET from scratch" if run == "turret" else "TURRET transfer (finetune)"
         assert summary[label]["jumpstart_mean"] == pytest.approx(jump["mean"])
+        # the curve is the periodic evaluation, and its point at step 0 is the jumpstart
+        grid, values = _runs_on_grid([cfg.out_dir / run], 50, None, 1, EVAL_KEY)
+        assert grid[0] == 0.0 and values[0, 0] == pytest.approx(jump["mean"])
+    # the scratch run is a fresh network at the transfer's initial std (its start's std)
+    scratch_init = json.loads((cfg.out_dir / "turret" / "init_from.json").read_text())
+    assert scratch_init["parts"] == "std" and scratch_init["copied"] == ["log_std"]
+    start = json.loads((cfg.out_dir / "turret-transfer" / "init_from.json").read_text())
+    assert scratch_init["source"] == start["source"] == big[0]
     # Rerunning skips the finished runs; after a source is retrained in place, the rerun
     # still reports the run made with the saved copy, and names the changed source.
     again = run_demo(dataclasses.replace(cfg, source=big))
@@ -272,7 +282,7 @@ def test_demo_trains_both_and_reports(tmp_path):
     metrics = (cfg.out_dir / "turret" / "metrics.csv").read_bytes()
     with pytest.raises(
         ConfigError,
-        match=r"(?s)another config.*new_robot_std_scale: 1.0 \(saved\) vs 0.6.*--out-dir",
+        match=r"(?s)another config.*new_robot_std_scale: 1.0 \(saved\) vs 0.6.*--out\b",
     ):
         run_demo(dataclasses.replace(cfg, source=big))
     assert (cfg.out_dir / "turret" / "metrics.csv").read_bytes() == metrics

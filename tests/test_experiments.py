@@ -85,7 +85,9 @@ def test_spec_fields_left_out_take_todays_defaults_not_a_saved_configs(tmp_path)
     key stands for."""
     path = tmp_path / "nets.toml"
     path.write_text(
-        SPEC.format(target="Centipede-6", method="turret", sources='"Centipede-4"', steps=64)
+        SPEC.format(
+            target="Centipede-6", method="turret", sources='"Centipede-4-paper1m"', steps=64
+        )
         + '[methods.pj]\nmethod = "turret"\nmodel = { action_decoder = "per_joint" }\n'
         + '[methods.tr]\nmethod = "turret-transfer"\nmodel = { target = { num_layers = 2 } }\n'
     )
@@ -151,9 +153,9 @@ def test_transfer_methods_get_the_tasks_sources():
     runs = plan(load_spec("morphology-transfer"), "paper", "out")
     by_task = {r.task: r.model.sources for r in runs if r.run.method == "turret-transfer"}
     assert by_task == {
-        "Walker2d": ("Hopper", "Centipede-4"),
-        "Centipede-8": ("HalfCheetah", "Ant"),
-        "Humanoid": ("HalfCheetah", "Ant"),
+        "Walker2d": ("Hopper-paper1m", "Centipede-4-paper1m"),
+        "Centipede-8": ("HalfCheetah-paper1m", "Ant-paper1m"),
+        "Humanoid": ("HalfCheetah-paper1m", "Ant-paper1m"),
     }
     ablation = {r.label: r.model for r in plan(load_spec("ablations"), "smoke", "out")}
     assert ablation["wo-attention"].target.propagation == "mean"
@@ -347,10 +349,10 @@ def test_the_cli_lists_the_plan_and_its_states(tmp_path, capsys):
 
 def test_target_and_source_placeholders_are_filled_per_task(tmp_path):
     runs = {r.key: r for r in plan(load_spec("transfer-controls"), "local", tmp_path)}
-    assert runs["Hopper/init__s1"].run.init_from == "Hopper"
-    assert runs["Centipede-4/init-transfer__s2"].run.init_from == "Centipede-4"
+    assert runs["Hopper/init__s1"].run.init_from == "Hopper-paper1m"
+    assert runs["Centipede-4/init-transfer__s2"].run.init_from == "Centipede-4-paper1m"
     assert runs["Hopper/noise__s3"].model.sources == ("results/controls/noise_Hopper",)
-    assert runs["Hopper/paper__s1"].model.sources == ("Hopper",)
+    assert runs["Hopper/paper__s1"].model.sources == ("Hopper-paper1m",)
     path = _spec(tmp_path)
     path.write_text(
         path.read_text().replace(
@@ -376,3 +378,50 @@ def test_numbered_source_and_robot_placeholders_name_each_source_and_its_robot(t
     path.write_text(path.read_text().replace("{source2}", "{source3}"))
     with pytest.raises(ConfigError, match=r"names \{source3\}, but task 'Walker2d' has only 2"):
         plan(load_spec(path), "smoke", tmp_path)
+
+
+def test_a_specs_controls_are_made_by_the_runner_where_missing(tmp_path, monkeypatch, capsys):
+    """A spec that reads a noise source plans from any directory: the runner makes the
+    control (an untrained copy of its ``like``, seed 0), exactly as ``turret untrained``
+    with the same options, and a dry run only names it."""
+    from turret.cli import main
+    from turret.experiments.controls import save_untrained
+    from turret.experiments.spec import Control
+    from turret.experiments.zoo import ZOO_DIR
+    from turret.persist.config import from_dict
+
+    path = _spec(tmp_path, target="Centipede-4", method="turret", sources='"Centipede-4-pjl"')
+    path.write_text(
+        path.read_text().replace(
+            'method = "turret"',
+            'method = "turret"\nrun = { init_from = "controls/noise-std_{source}" }',
+        )
+        + '[controls]\n"controls/noise-std_{source}" = { like = "{source}", log_std = true }\n'
+    )
+    monkeypatch.chdir(tmp_path)  # a directory without the committed controls
+    runs = plan(load_spec(path), "smoke", "grid")
+    assert runs[0].controls == (
+        Control("controls/noise-std_Centipede-4-pjl", "Centipede-4-pjl", True),
+    )
+    main(["experiment", str(path), "--out", "grid", "--dry-run"])
+    assert "to make: an untrained copy of Centipede-4-pjl" in capsys.readouterr().out
+    assert not (tmp_path / "controls").exists()
+    run_grid(runs[:1], workers=1)
+    made = json.loads((tmp_path / "controls/noise-std_Centipede-4-pjl/model.json").read_text())
+    like = json.loads((ZOO_DIR / "Centipede-4-pjl" / "model.json").read_text())
+    by_hand = save_untrained(
+        "Centipede-4", tmp_path / "by_hand", from_dict(StructuredConfig, like["model_config"]),
+        0, "Centipede-4-pjl", "Centipede-4-pjl",
+    )  # fmt: skip
+    assert (
+        made["tensors_sha256"]
+        == json.loads(by_hand.with_suffix(".json").read_text())["tensors_sha256"]
+    )
+    assert made["untrained"] == {
+        "seed": 0,
+        "normaliser_from": "Centipede-4-pjl",
+        "log_std_from": "Centipede-4-pjl",
+    }
+    path.write_text(path.read_text().replace("log_std = true", "log_std = 1"))
+    with pytest.raises(ConfigError, match="needs like = 'POLICY'"):
+        load_spec(path)

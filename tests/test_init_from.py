@@ -28,7 +28,7 @@ def _fresh(env_id: str, cfg: StructuredConfig, seed: int = 5):
 
 
 def test_the_same_robot_and_network_copies_everything_and_acts_like_the_source():
-    source, _ = load_policy(ZOO_DIR / "Centipede-4")
+    source, _ = load_policy(ZOO_DIR / "Centipede-4-paper1m")
     target = _fresh("Centipede-4", StructuredConfig(preset="paper"))
     report = target.initialise_from(source)
     assert report["fresh"] == [] and report["log_std"] == "copied"
@@ -41,7 +41,7 @@ def test_the_same_robot_and_network_copies_everything_and_acts_like_the_source()
 
 
 def test_another_robot_gets_G_and_hidden_layers_and_a_fresh_output_layer():
-    source, _ = load_policy(ZOO_DIR / "Centipede-4")  # paper: actor and critic own a G each
+    source, _ = load_policy(ZOO_DIR / "Centipede-4-paper1m")  # paper: actor and critic own a G each
     target = _fresh("Centipede-12", StructuredConfig())  # lean: one shared G
     before = {k: v.clone() for k, v in target.state_dict().items()}
     report = target.initialise_from(source)

@@ -86,3 +86,30 @@ def test_episode_reward_terms_add_up_to_the_return():
     torch.manual_seed(1)
     same = evaluate(policy, "Centipede-4", "graph", 3, 7, False, kw)
     np.testing.assert_array_equal(same, out["return"])
+
+
+def test_periodic_evaluation_leaves_training_unchanged_and_logs_every_kth_update(tmp_path):
+    """--eval-every 3 over 4 updates: evaluated after updates 3 and 4 (the last), NaN in
+    between; every training column and the final weights as without it."""
+    from safetensors.numpy import load_file
+
+    from turret.algos.ppo import EVAL_SEED_STRIDE
+
+    train(tiny(tmp_path / "plain"))
+    train(tiny(tmp_path / "evaluated", eval_every=3, eval_episodes=2))
+    plain, evaluated = metric_rows(tmp_path / "plain"), metric_rows(tmp_path / "evaluated")
+    eval_keys = ("eval/return", "eval/return_std", "eval/length")
+    assert [{k: v for k, v in r.items() if k not in eval_keys} for r in evaluated] == plain
+    returns = [float(r["eval/return"]) for r in evaluated]
+    assert np.isnan(returns[:2]).all() and np.isfinite(returns[2:]).all()
+    a, b = (load_file(tmp_path / n / "model.safetensors") for n in ("plain", "evaluated"))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    # the last evaluation is the final policy's sampled return on its own seeded episodes
+    policy, meta = load_policy(tmp_path / "evaluated")
+    seed = 3 + JUMPSTART_SEED_OFFSET + EVAL_SEED_STRIDE * 4
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        expected = evaluate(policy, "Hopper", meta["env"]["obs_mode"], 2, seed, False)
+    assert returns[3] == pytest.approx(float(np.mean(expected)), rel=1e-6)
+    with pytest.raises(ConfigError, match="--eval-every must be >= 0"):
+        train(tiny(tmp_path / "bad", eval_every=-1))

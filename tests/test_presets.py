@@ -109,7 +109,9 @@ def test_a_lean_config_saved_before_the_decoder_option_loads_with_the_global_dec
     assert from_dict(StructuredConfig, old, saved=False).action_decoder == "per_joint_local"
 
 
-@pytest.mark.parametrize("name", ["Centipede-4", "Centipede-6", "Hopper", "HalfCheetah", "Ant"])
+@pytest.mark.parametrize(
+    "name", [f"{r}-paper1m" for r in ("Centipede-4", "Centipede-6", "Hopper", "HalfCheetah", "Ant")]
+)
 def test_zoo_policies_load_as_the_paper_preset(name):
     policy, meta = load_policy(ZOO_DIR / name)
     assert "preset" not in meta["model_config"]  # trained before presets existed
@@ -136,7 +138,7 @@ def test_paper_preset_reproduces_the_network_before_presets():
             torch.testing.assert_close(
                 policy.embed(policy.normalize(obs)), ref[f"{robot}.s_emb"], atol=1e-5, rtol=1e-5
             )
-    zoo, _ = load_policy(ZOO_DIR / "Centipede-4")
+    zoo, _ = load_policy(ZOO_DIR / "Centipede-4-paper1m")
     for robot in ("Centipede-4", "Centipede-12"):
         obs, adj = ref[f"zoo4_on_{robot}.obs"], adjacency_tensor(_info(robot).morphology)
         with torch.no_grad():

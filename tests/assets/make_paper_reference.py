@@ -37,7 +37,7 @@ for robot in ("Centipede-8", "Hopper"):
         out[f"{robot}.s_emb"] = policy.embed(policy.normalize(obs))
 
 # The zoo's Centipede-4 on its own graph and on Centipede-12's.
-zoo, _ = load_policy(ZOO_DIR / "Centipede-4")
+zoo, _ = load_policy(ZOO_DIR / "Centipede-4-paper1m")
 for robot in ("Centipede-4", "Centipede-12"):
     m = turret.make(robot).unwrapped.morphology
     gen = torch.Generator().manual_seed(7)

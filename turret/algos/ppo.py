@@ -1,7 +1,9 @@
 """PPO (Schulman et al. 2017): the one training loop that every method shares.
 
-Read top to bottom, ``train`` is CleanRL's ``ppo_continuous_action.py`` loop with these
-choices (SPEC §5):
+``train`` reads as CleanRL's ``ppo_continuous_action.py`` loop, each phase a function
+beside it: ``setup`` (envs, policy, run directory, a resumed state), then per update
+``collect_rollout``, ``rollout_batch`` (advantages), ``optimize`` and ``checkpoint``.
+The choices (docs/spec.md §5):
 
 - Rollouts of ``steps_per_update`` steps over ``num_envs`` in-process envs (``VecEnv``),
   actions sampled from ``policy.distribution`` for all envs in one batched call.
@@ -36,7 +38,7 @@ from torch import nn
 from turret.algos.evaluate import measure_jumpstart
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
-from turret.algos.policy import evaluate_actions, evaluate_rollout, get_method
+from turret.algos.policy import MethodSpec, evaluate_actions, evaluate_rollout, get_method
 from turret.algos.ppo_math import (
     PPOLoss,
     adapt_learning_rate,
@@ -59,6 +61,7 @@ from turret.algos.run_setup import (
     training_state,
 )
 from turret.algos.stop import StopRequests
+from turret.algos.vec_env import VecEnv
 from turret.errors import CheckpointError, ConfigError, TurretError
 from turret.persist.checkpoint import (
     atomic_write_json,
@@ -68,7 +71,7 @@ from turret.persist.checkpoint import (
     save_policy,
 )
 from turret.persist.config import PPOConfig, RunConfig, validate
-from turret.persist.run_dir import RunDir
+from turret.persist.run_dir import MetricsLogger, RunDir, RunLock
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +109,68 @@ def train(
         CheckpointError: the checkpoint to resume from is missing or corrupt.
         TurretError: non-finite observation, reward or loss (the last checkpoint stays).
     """
+    t = setup(*effective_config(cfg, model_cfg))
+    cfg, p = t.cfg, t.cfg.ppo
+    rows: list[dict[str, Any]] = []
+    stop = StopRequests()
+    # numpy's BLAS (the MLP's minibatch matmuls) gets the same thread budget as torch, so
+    # that its idle worker threads do not compete with env stepping or other trainings.
+    blas = threadpool_limits(limits=cfg.torch_threads, user_api="blas")
+    try:
+        stop.install()
+        for update in range(t.progress["update"], cfg.num_updates):
+            if p.adaptive_kl is None:
+                t.lr = scheduled_learning_rate(
+                    p.learning_rate, update, cfg.num_updates, p.anneal_lr, p.lr_warmup
+                )
+            t.optimizer.set_lr(t.lr)
+            if hasattr(t.policy, "set_training_progress"):
+                t.policy.set_training_progress(update / cfg.num_updates)
+
+            t_rollout = time.perf_counter()
+            episodes = collect_rollout(t)
+            batch = rollout_batch(t)
+            t_optimize = time.perf_counter()
+            losses = optimize(t, batch, update)
+            row = metrics_row(t, update, episodes, batch, losses, t_rollout, t_optimize)
+            if cfg.eval_every:
+                row |= evaluation(t, update)
+            t.metrics_log.log(row)
+            rows.append(row)
+            if callback is not None:
+                callback(row)
+
+            last = update + 1 == cfg.num_updates
+            if (update + 1) % cfg.checkpoint_every == 0 or last or stop.requested:
+                checkpoint(t, update + 1, row["time"])
+            if stop.requested and not last:
+                log.warning(
+                    "stopped at update %d (step %d); continue with --resume",
+                    update + 1,
+                    t.global_step,
+                )
+                break
+    finally:
+        blas.restore_original_limits()
+        stop.restore()
+        t.close()
+    stopped_by = stop.signal.name if stop.requested else None
+    return TrainResult(run_dir=t.run, policy=t.policy, metrics=rows, stopped_by=stopped_by)
+
+
+# --------------------------------------------------------------------------- setup
+
+
+def effective_config(cfg: RunConfig, model_cfg: Any) -> tuple[RunConfig, MethodSpec, Any]:
+    """``(run, method, model config)`` as they train: an alias (``mlp``) becomes its
+    method's name, and the model may set PPO settings (``effective_run``); both checked.
+
+    Raises:
+        ConfigError: an invalid value or an unknown method.
+    """
     validate(cfg)
     spec = get_method(cfg.method)
+    cfg = dataclasses.replace(cfg, method=spec.name)  # an alias (mlp) is saved as its method
     model_cfg = spec.config_cls() if model_cfg is None else model_cfg
     given, cfg = cfg, effective_run(cfg, model_cfg)
     for f in dataclasses.fields(PPOConfig):
@@ -122,35 +185,85 @@ def train(
             cfg.init_std_scale, cfg.method,
         )  # fmt: skip
     validate(cfg)  # again: the model may have set PPO settings
-    p = cfg.ppo
+    return cfg, spec, model_cfg
+
+
+@dataclasses.dataclass
+class RolloutBuffers:
+    """One update's rollout on the training device, each ``[T, E, ...]``."""
+
+    obs: torch.Tensor
+    """``[T, E, *obs_shape]`` the raw observations acted on."""
+    next_obs: torch.Tensor
+    """``[T, E, *obs_shape]`` the observation each step reached (the final one where done)."""
+    actions: torch.Tensor
+    """``[T, E, A]``."""
+    rewards: torch.Tensor
+    """``[T, E]`` scaled rewards (raw with ``--ppo.no-norm-reward``)."""
+    terminated: torch.Tensor
+    """``[T, E]`` bool."""
+    dones: torch.Tensor
+    """``[T, E]`` bool: terminated or truncated."""
+
+    @classmethod
+    def zeros(cls, T: int, E: int, envs: VecEnv, device: torch.device) -> RolloutBuffers:
+        obs = torch.zeros((T, E, *envs.obs_shape), device=device)
+        return cls(
+            obs, torch.zeros_like(obs), torch.zeros((T, E, envs.action_dim), device=device),
+            torch.zeros((T, E), device=device),
+            torch.zeros((T, E), dtype=torch.bool, device=device),
+            torch.zeros((T, E), dtype=torch.bool, device=device),
+        )  # fmt: skip
+
+
+@dataclasses.dataclass
+class Training:
+    """A training in progress: what ``train``'s phases share."""
+
+    cfg: RunConfig
+    spec: MethodSpec
+    policy: nn.Module
+    envs: VecEnv
+    run: RunDir
+    lock: RunLock
+    optimizer: FlatAdam
+    reward_scaler: RewardScaler
+    metrics_log: MetricsLogger
+    full_config: dict[str, Any]
+    meta: dict[str, Any]
+    """``model.json``'s metadata (the progress is added at each checkpoint)."""
+    progress: dict[str, Any]
+    """``update``, ``global_step`` and ``elapsed`` where this call starts."""
+    buffers: RolloutBuffers
+    env_obs: torch.Tensor
+    """The envs' current observations (shares memory with their buffer)."""
+    device: torch.device
+    global_step: int
+    lr: float
+    """The learning rate (the adaptive schedule's, carried over by a resumed run)."""
+    session_start: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def close(self) -> None:
+        self.metrics_log.close()
+        self.envs.close()
+        self.lock.release()
+
+
+def setup(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> Training:
+    """Seeds, envs, policy (its start), run directory and optimiser, or a resumed state.
+
+    Envs and policy come first: an unknown env or a bad model fails before the run
+    directory is touched.
+    """
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-
-    # Envs and policy first: an unknown env or a bad model fails before the run dir is touched.
     envs = make_vec_env(cfg, spec)
     lock = None
     try:
         info = env_info_of(envs, cfg.env, cfg.env_kwargs_dict)
         device = resolve_device(cfg.device)
-        policy = build_policy(spec, info, model_cfg)
-        # --init-from before the run directory exists: a bad source creates nothing. When a
-        # checkpoint is resumed below, it overrides these weights.
-        init_report = (
-            initialise_policy(policy, spec, cfg.init_from, cfg.init_parts)
-            if cfg.init_from
-            else None
-        )
-        if init_report is None:  # a method that starts from a source by itself (init_target)
-            init_report = getattr(policy, "init_report", None)
-        if cfg.init_std_scale != 1.0:
-            if init_report is None:
-                raise ConfigError(
-                    f"--init-std-scale {cfg.init_std_scale:g} scales the std of a start from a "
-                    "trained policy, and this run starts from none: add --init-from (or a "
-                    "transfer's init_target), or leave it at 1"
-                )
-            init_report = {**init_report, "std_scale": scale_start_std(policy, cfg.init_std_scale)}
+        policy, init_report = initial_policy(cfg, spec, info, model_cfg)
         policy.to(device)  # before FlatAdam, which makes the parameters views of one buffer
         if cfg.compile and hasattr(policy, "compile_for_training"):
             log.info("--compile: %d networks compile on first use", policy.compile_for_training())
@@ -159,37 +272,23 @@ def train(
         run = RunDir.prepare(
             cfg.resolved_run_dir, full_config, resume=cfg.resume, compare=compare, defaults=defaults
         )
-        lock = run.lock()  # one training per run directory; released in the finally below
+        lock = run.lock()  # one training per run directory; released by Training.close
+        p = cfg.ppo
         optimizer = FlatAdam(
             policy, lr=p.learning_rate, eps=p.adam_eps, max_grad_norm=p.max_grad_norm
         )
         reward_scaler = RewardScaler(cfg.num_envs, p.gamma, clip=p.reward_clip)
+        meta = policy_meta(spec.name, model_cfg, info, spec.obs_mode)
         latest = run.latest_checkpoint() if cfg.resume else None
         if latest is None:
-            if init_report is not None:
-                atomic_write_json(run.path / "init_from.json", init_report)
-            if cfg.jumpstart_episodes:
-                if hasattr(policy, "set_training_progress"):
-                    policy.set_training_progress(0.0)  # p as in the first rollout
-                log.info("jumpstart: %d episodes of the initial policy", cfg.jumpstart_episodes)
-                jump = measure_jumpstart(
-                    policy, cfg.env, spec.obs_mode, cfg.jumpstart_episodes, cfg.seed,
-                    cfg.env_kwargs_dict,
-                )  # fmt: skip
-                atomic_write_json(run.path / "jumpstart.json", jump)
-            envs.reset()
-            progress = {"update": 0, "global_step": 0, "elapsed": 0.0}
+            progress = start(cfg, spec, run, policy, envs, init_report)
         else:
             state, _ = load_checkpoint(latest)
             progress = restore_training_state(state, policy, optimizer, reward_scaler, envs)
             try:  # a kill between writing model.safetensors and model.json breaks the pair
                 load_checkpoint(run.model_stem)
             except CheckpointError:
-                save_policy(
-                    run.model_stem,
-                    policy,
-                    {**policy_meta(spec.name, model_cfg, info, spec.obs_mode), **progress},
-                )
+                save_policy(run.model_stem, policy, {**meta, **progress})
             log.info(
                 "resumed %s at update %d (step %d)",
                 run.path,
@@ -208,175 +307,240 @@ def train(
         raise
     if progress["update"] >= cfg.num_updates:
         log.info("%s is already complete (%d updates)", run.path, progress["update"])
+    return Training(
+        cfg, spec, policy, envs, run, lock, optimizer, reward_scaler, metrics_log, full_config,
+        meta, progress, RolloutBuffers.zeros(cfg.steps_per_env, cfg.num_envs, envs, device),
+        torch.from_numpy(envs.obs), device, global_step=progress["global_step"],
+        lr=progress.get("lr", p.learning_rate),
+    )  # fmt: skip
 
-    T, E = cfg.steps_per_env, cfg.num_envs
-    obs_buf = torch.zeros((T, E, *envs.obs_shape), device=device)
-    next_obs_buf = torch.zeros_like(obs_buf)
-    actions_buf = torch.zeros((T, E, envs.action_dim), device=device)
-    rewards_buf = torch.zeros((T, E), device=device)
-    terminated_buf = torch.zeros((T, E), dtype=torch.bool, device=device)
-    dones_buf = torch.zeros((T, E), dtype=torch.bool, device=device)
-    env_obs = torch.from_numpy(envs.obs)  # shares memory with the envs' buffer
-    meta = policy_meta(spec.name, model_cfg, info, spec.obs_mode)
 
-    rows: list[dict[str, Any]] = []
-    global_step = progress["global_step"]
-    session_start, session_step = time.perf_counter(), global_step
-    stop = StopRequests()
-    # numpy's BLAS (the MLP's minibatch matmuls) gets the same thread budget as torch, so
-    # that its idle worker threads do not compete with env stepping or other trainings.
-    blas = threadpool_limits(limits=cfg.torch_threads, user_api="blas")
-    lr = progress.get("lr", p.learning_rate)  # the adaptive schedule's, carried over
-    try:
-        stop.install()
-        for update in range(progress["update"], cfg.num_updates):
-            if p.adaptive_kl is None:
-                lr = scheduled_learning_rate(
-                    p.learning_rate, update, cfg.num_updates, p.anneal_lr, p.lr_warmup
+def initial_policy(
+    cfg: RunConfig, spec: MethodSpec, info: Any, model_cfg: Any
+) -> tuple[nn.Module, dict[str, Any] | None]:
+    """The policy as training starts: fresh, or from ``--init-from`` (std scaled), and the
+    report of what was copied (``init_from.json``; None for a fresh start).
+
+    ``--init-from`` is read before the run directory exists: a bad source creates nothing.
+    When a checkpoint is resumed, it overrides these weights.
+    """
+    policy = build_policy(spec, info, model_cfg)
+    init_report = (
+        initialise_policy(policy, spec, cfg.init_from, cfg.init_parts) if cfg.init_from else None
+    )
+    if init_report is None:  # a method that starts from a source by itself (init_target)
+        init_report = getattr(policy, "init_report", None)
+    if cfg.init_std_scale != 1.0:
+        if init_report is None:
+            raise ConfigError(
+                f"--init-std-scale {cfg.init_std_scale:g} scales the std of a start from a "
+                "trained policy, and this run starts from none: add --init-from (or a "
+                "transfer's init_target), or leave it at 1"
+            )
+        init_report = {**init_report, "std_scale": scale_start_std(policy, cfg.init_std_scale)}
+    return policy, init_report
+
+
+def start(
+    cfg: RunConfig,
+    spec: MethodSpec,
+    run: RunDir,
+    policy: nn.Module,
+    envs: VecEnv,
+    init_report: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """A fresh run's start: ``init_from.json``, the jumpstart episodes, the envs' reset."""
+    if init_report is not None:
+        atomic_write_json(run.path / "init_from.json", init_report)
+    if cfg.jumpstart_episodes:
+        if hasattr(policy, "set_training_progress"):
+            policy.set_training_progress(0.0)  # p as in the first rollout
+        log.info("jumpstart: %d episodes of the initial policy", cfg.jumpstart_episodes)
+        jump = measure_jumpstart(
+            policy, cfg.env, spec.obs_mode, cfg.jumpstart_episodes, cfg.seed,
+            cfg.env_kwargs_dict,
+        )  # fmt: skip
+        atomic_write_json(run.path / "jumpstart.json", jump)
+    envs.reset()
+    return {"update": 0, "global_step": 0, "elapsed": 0.0}
+
+
+# --------------------------------------------------------------------------- one update
+
+
+def collect_rollout(t: Training) -> tuple[list[float], list[int]]:
+    """``T`` steps of every env with sampled actions, into ``t.buffers``.
+
+    Returns:
+        The returns and lengths of the episodes that ended during the rollout.
+    """
+    b, p = t.buffers, t.cfg.ppo
+    T, E = b.dones.shape
+    ep_returns, ep_lengths = [], []
+    t.policy.eval()
+    with torch.no_grad():
+        for i in range(T):
+            b.obs[i] = t.env_obs
+            action = t.policy.distribution(b.obs[i]).sample()
+            b.actions[i] = action
+            step = t.envs.step(action.cpu().numpy())
+            b.next_obs[i] = torch.from_numpy(step.next_obs)
+            done_np = step.terminated | step.truncated
+            dones = torch.from_numpy(done_np)
+            rewards = t.reward_scaler(step.rewards, done_np) if p.norm_reward else step.rewards
+            b.rewards[i] = torch.from_numpy(rewards)
+            b.terminated[i] = torch.from_numpy(step.terminated)
+            b.dones[i] = dones
+            ep_returns += step.episode_returns.tolist()
+            ep_lengths += step.episode_lengths.tolist()
+    t.global_step += T * E
+    return ep_returns, ep_lengths
+
+
+def rollout_batch(t: Training) -> tuple[torch.Tensor, ...]:
+    """The rollout as PPO's samples, after the normaliser's update with its observations.
+
+    Returns:
+        ``(obs, actions, log_probs, advantages, returns, values)``, each ``[T*E, ...]``,
+        plus ``aux`` where the policy computes per-sample inputs once per rollout (a
+        transfer's frozen sources); they travel with their samples through the minibatches.
+    """
+    b, p = t.buffers, t.cfg.ppo
+    T, E = b.dones.shape
+    b_obs = b.obs.reshape(T * E, *b.obs.shape[2:])
+    b_actions = b.actions.reshape(T * E, -1)
+    with torch.no_grad():
+        if p.norm_obs:
+            t.policy.obs_normalizer.update(b_obs)
+        ev = evaluate_rollout(t.policy, b.obs, b.actions, b.next_obs, b.dones, p.minibatch_size)
+        advantages, returns = compute_gae(
+            b.rewards, ev.values, ev.next_values, b.terminated, b.dones, p.gamma, p.gae_lambda
+        )
+    batch = (b_obs, b_actions, ev.log_probs, advantages.reshape(-1), returns.reshape(-1))
+    return (*batch, ev.values.reshape(-1), *(() if ev.aux is None else (ev.aux,)))
+
+
+def optimize(t: Training, batch: tuple[torch.Tensor, ...], update: int) -> dict[str, Any]:
+    """``update_epochs`` passes of shuffled minibatches (fewer where ``--ppo.target-kl``
+    stops them); the KL-adaptive schedule moves ``t.lr`` after every minibatch.
+
+    Returns:
+        The mean loss pieces, the mean gradient norm and the epochs run.
+
+    Raises:
+        TurretError: a non-finite loss or gradient.
+    """
+    p = t.cfg.ppo
+    n = len(batch[0])
+    t.policy.train()
+    stats, grad_norms = [], []
+    for epoch in range(p.update_epochs):
+        perm = torch.randperm(n).to(t.device)  # drawn on the CPU on every device
+        shuffled = [x[perm] for x in batch]
+        epoch_kl = []
+        for begin in range(0, n, p.minibatch_size):
+            mb = [x[begin : begin + p.minibatch_size] for x in shuffled]
+            t.optimizer.zero_grad()
+            out = minibatch_gradients(t.policy, p, *mb)
+            grad_norm = t.optimizer.step()
+            if not math.isfinite(grad_norm):
+                raise TurretError(
+                    f"non-finite loss or gradient at update {update + 1}, epoch {epoch + 1} "
+                    f"(policy_loss={out.policy_loss.item()}, value_loss="
+                    f"{out.value_loss.item()}, grad_norm={grad_norm}); try a lower "
+                    f"--ppo.learning-rate. The last good checkpoint is kept: "
+                    f"{t.run.latest_checkpoint()}"
                 )
-            optimizer.set_lr(lr)
-            if hasattr(policy, "set_training_progress"):
-                policy.set_training_progress(update / cfg.num_updates)
-
-            # ---- rollout
-            t_rollout = time.perf_counter()
-            ep_returns, ep_lengths = [], []
-            policy.eval()
-            with torch.no_grad():
-                for t in range(T):
-                    obs_buf[t] = env_obs
-                    action = policy.distribution(obs_buf[t]).sample()
-                    actions_buf[t] = action
-                    step = envs.step(action.cpu().numpy())
-                    next_obs_buf[t] = torch.from_numpy(step.next_obs)
-                    done_np = step.terminated | step.truncated
-                    dones = torch.from_numpy(done_np)
-                    rewards = (
-                        reward_scaler(step.rewards, done_np) if p.norm_reward else step.rewards
-                    )
-                    rewards_buf[t] = torch.from_numpy(rewards)
-                    terminated_buf[t] = torch.from_numpy(step.terminated)
-                    dones_buf[t] = dones
-                    ep_returns += step.episode_returns.tolist()
-                    ep_lengths += step.episode_lengths.tolist()
-            global_step += T * E
-
-            # ---- normaliser, then log-probs, values and advantages of the rollout
-            b_obs = obs_buf.reshape(T * E, *envs.obs_shape)
-            b_actions = actions_buf.reshape(T * E, -1)
-            with torch.no_grad():
-                if p.norm_obs:
-                    policy.obs_normalizer.update(b_obs)
-                # b_aux: per-sample inputs a policy computes once per rollout (a transfer's
-                # frozen sources); they travel with their samples through the minibatches.
-                ev = evaluate_rollout(
-                    policy, obs_buf, actions_buf, next_obs_buf, dones_buf, p.minibatch_size
+            stats.append(torch.stack(out[1:]))
+            grad_norms.append(grad_norm)
+            epoch_kl.append(out.approx_kl)
+            if p.adaptive_kl is not None:
+                kl = float(out.approx_kl)
+                t.lr = adapt_learning_rate(
+                    t.lr, kl, p.adaptive_kl, p.learning_rate / 1000, p.learning_rate
                 )
-                b_aux, b_logprobs, b_values = ev.aux, ev.log_probs, ev.values.reshape(-1)
-                advantages, returns = compute_gae(
-                    rewards_buf, ev.values, ev.next_values, terminated_buf, dones_buf,
-                    p.gamma, p.gae_lambda,
-                )  # fmt: skip
-            b_returns = returns.reshape(-1)
+                t.optimizer.set_lr(t.lr)
+        if p.target_kl is not None and torch.stack(epoch_kl).mean() > p.target_kl:
+            break
+    pl, vl, ent, kl, clipfrac = torch.stack(stats).mean(0).tolist()
+    return {
+        "losses/policy_loss": pl,
+        "losses/value_loss": vl,
+        "losses/entropy": ent,
+        "losses/approx_kl": kl,
+        "losses/clipfrac": clipfrac,
+        "losses/grad_norm": float(np.mean(grad_norms)),
+        "losses/epochs": epoch + 1,
+    }
 
-            # ---- optimise: update_epochs passes of shuffled minibatches
-            t_optimize = time.perf_counter()
-            policy.train()
-            batch = (b_obs, b_actions, b_logprobs, advantages.reshape(-1), b_returns, b_values)
-            batch += () if b_aux is None else (b_aux,)
-            stats, grad_norms = [], []
-            for epoch in range(p.update_epochs):
-                perm = torch.randperm(T * E).to(device)  # drawn on the CPU on every device
-                shuffled = [x[perm] for x in batch]
-                epoch_kl = []
-                for start in range(0, T * E, p.minibatch_size):
-                    mb = [x[start : start + p.minibatch_size] for x in shuffled]
-                    optimizer.zero_grad()
-                    out = minibatch_gradients(policy, p, *mb)
-                    grad_norm = optimizer.step()
-                    if not math.isfinite(grad_norm):
-                        raise TurretError(
-                            f"non-finite loss or gradient at update {update + 1}, epoch {epoch + 1} "
-                            f"(policy_loss={out.policy_loss.item()}, value_loss="
-                            f"{out.value_loss.item()}, grad_norm={grad_norm}); try a lower "
-                            f"--ppo.learning-rate. The last good checkpoint is kept: "
-                            f"{run.latest_checkpoint()}"
-                        )
-                    stats.append(torch.stack(out[1:]))
-                    grad_norms.append(grad_norm)
-                    epoch_kl.append(out.approx_kl)
-                    if p.adaptive_kl is not None:
-                        kl = float(out.approx_kl)
-                        lr = adapt_learning_rate(
-                            lr, kl, p.adaptive_kl, p.learning_rate / 1000, p.learning_rate
-                        )
-                        optimizer.set_lr(lr)
-                if p.target_kl is not None and torch.stack(epoch_kl).mean() > p.target_kl:
-                    break
-            epochs_done = epoch + 1  # fewer than update_epochs when --ppo.target-kl stopped it
 
-            # ---- log
-            pl, vl, ent, kl, clipfrac = torch.stack(stats).mean(0).tolist()
-            gn = float(np.mean(grad_norms))
-            now = time.perf_counter()
-            row = {
-                "global_step": global_step,
-                "update": update + 1,
-                "charts/episodic_return": float(np.mean(ep_returns))
-                if ep_returns
-                else float("nan"),
-                "charts/episodic_length": float(np.mean(ep_lengths))
-                if ep_lengths
-                else float("nan"),
-                "charts/episodes": len(ep_returns),
-                "charts/learning_rate": lr,
-                "losses/policy_loss": pl,
-                "losses/value_loss": vl,
-                "losses/entropy": ent,
-                "losses/approx_kl": kl,
-                "losses/clipfrac": clipfrac,
-                "losses/grad_norm": gn,
-                "losses/explained_variance": explained_variance(b_values, b_returns),
-                "losses/epochs": epochs_done,
-                **(policy.training_metrics() if hasattr(policy, "training_metrics") else {}),
-                "charts/SPS": (global_step - session_step) / (now - session_start),
-                "time": progress["elapsed"] + now - session_start,
-                "time/rollout_s": t_optimize - t_rollout,
-                "time/optimize_s": now - t_optimize,
-            }
-            metrics_log.log(row)
-            rows.append(row)
-            if callback is not None:
-                callback(row)
+def metrics_row(
+    t: Training,
+    update: int,
+    episodes: tuple[list[float], list[int]],
+    batch: tuple[torch.Tensor, ...],
+    losses: dict[str, Any],
+    t_rollout: float,
+    t_optimize: float,
+) -> dict[str, Any]:
+    """The update's row of ``metrics.csv`` (and TensorBoard)."""
+    ep_returns, ep_lengths = episodes
+    values, returns = batch[5], batch[4]
+    now = time.perf_counter()
+    session_step = t.progress["global_step"]
+    epochs = losses.pop("losses/epochs")
+    return {
+        "global_step": t.global_step,
+        "update": update + 1,
+        "charts/episodic_return": float(np.mean(ep_returns)) if ep_returns else float("nan"),
+        "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
+        "charts/episodes": len(ep_returns),
+        "charts/learning_rate": t.lr,
+        **losses,
+        "losses/explained_variance": explained_variance(values, returns),
+        "losses/epochs": epochs,
+        **(t.policy.training_metrics() if hasattr(t.policy, "training_metrics") else {}),
+        "charts/SPS": (t.global_step - session_step) / (now - t.session_start),
+        "time": t.progress["elapsed"] + now - t.session_start,
+        "time/rollout_s": t_optimize - t_rollout,
+        "time/optimize_s": now - t_optimize,
+    }
 
-            # ---- checkpoint (policy for eval, then the full training state)
-            last = update + 1 == cfg.num_updates
-            if (update + 1) % cfg.checkpoint_every == 0 or last or stop.requested:
-                done = {"update": update + 1, "global_step": global_step, "elapsed": row["time"]}
-                if p.adaptive_kl is not None:
-                    done["lr"] = lr
-                save_policy(run.model_stem, policy, {**meta, **done})
-                stem = run.checkpoint_stem(update + 1)
-                state = training_state(policy, optimizer, reward_scaler, envs, done)
-                save_checkpoint(
-                    stem, state, {"kind": "training", **meta, "config": full_config["run"]}
-                )
-                run.commit_checkpoint(stem)
-            if stop.requested and not last:
-                log.warning(
-                    "stopped at update %d (step %d); continue with --resume",
-                    update + 1,
-                    global_step,
-                )
-                break
-    finally:
-        blas.restore_original_limits()
-        stop.restore()
-        metrics_log.close()
-        envs.close()
-        lock.release()
-    stopped_by = stop.signal.name if stop.requested else None
-    return TrainResult(run_dir=run, policy=policy, metrics=rows, stopped_by=stopped_by)
+
+#: Stride of the periodic evaluations' env and RNG seeds, from the jumpstart's.
+EVAL_SEED_STRIDE = 7919
+
+
+def evaluation(t: Training, update: int) -> dict[str, float]:
+    """``--eval-every``: the policy's mean return over ``eval_episodes`` whole episodes after
+    this update (NaN in the updates between), measured as the jumpstart is (sampled actions,
+    fresh envs, a forked RNG: training goes on exactly as without it)."""
+    cfg = t.cfg
+    if (update + 1) % cfg.eval_every and update + 1 < cfg.num_updates:
+        return {"eval/return": math.nan, "eval/return_std": math.nan, "eval/length": math.nan}
+    result = measure_jumpstart(
+        t.policy, cfg.env, t.spec.obs_mode, cfg.eval_episodes,
+        cfg.seed + EVAL_SEED_STRIDE * (update + 1), cfg.env_kwargs_dict,
+    )  # fmt: skip
+    if hasattr(t.policy, "training_metrics"):
+        t.policy.training_metrics()  # drop what the evaluation added to the rollout statistics
+    return {
+        "eval/return": result["mean"],
+        "eval/return_std": result["std"],
+        "eval/length": result["terms"]["length"],
+    }
+
+
+def checkpoint(t: Training, updates: int, elapsed: float) -> None:
+    """The policy for eval (``model.*``), then the full training state (``checkpoints/``)."""
+    done = {"update": updates, "global_step": t.global_step, "elapsed": elapsed}
+    if t.cfg.ppo.adaptive_kl is not None:
+        done["lr"] = t.lr
+    save_policy(t.run.model_stem, t.policy, {**t.meta, **done})
+    stem = t.run.checkpoint_stem(updates)
+    state = training_state(t.policy, t.optimizer, t.reward_scaler, t.envs, done)
+    save_checkpoint(stem, state, {"kind": "training", **t.meta, "config": t.full_config["run"]})
+    t.run.commit_checkpoint(stem)
 
 
 def minibatch_gradients(

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 RETURN_KEY = "charts/episodic_return"
+#: The periodic evaluation's mean return over whole episodes (``--eval-every``).
+EVAL_KEY = "eval/return"
 
 
 def read_curve(run_dir: str | Path, key: str = RETURN_KEY) -> tuple[np.ndarray, np.ndarray]:
@@ -163,6 +165,7 @@ def summarize(
     run_dirs: list[str | Path],
     total_steps: float | None = None,
     until_step: float | None = None,
+    key: str = RETURN_KEY,
 ) -> dict[str, float]:
     """Per-method summary over seeds: mean, std and 95% CI of jumpstart, AUC, final return.
 
@@ -171,8 +174,12 @@ def summarize(
         total_steps: End of the AUC's span only (jumpstart and final use the whole curve).
         until_step: Cut every curve here first (see :func:`truncate`), so that all three
             metrics compare runs of different lengths at one budget.
+        key: The curve: the training return, or ``EVAL_KEY`` (the periodic evaluation,
+            whose AUC starts at the measured initial return at step 0, :func:`with_start`).
     """
-    curves = [truncate(*read_curve(d), until_step) for d in run_dirs]
+    curves = [truncate(*read_curve(d, key), until_step) for d in run_dirs]
+    if key == EVAL_KEY:
+        curves = [with_start(d, *c) for d, c in zip(run_dirs, curves, strict=True)]
     table: dict[str, float] = {"runs": float(len(curves))}
     for name, fn in (
         ("jumpstart", lambda d, s, v: run_jumpstart(d, s, v)),

@@ -13,7 +13,16 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.ticker import FuncFormatter
 
-from turret.analysis.metrics import mean_ci, on_grid, read_curve, smooth, truncate, with_start
+from turret.analysis.metrics import (
+    EVAL_KEY,
+    RETURN_KEY,
+    mean_ci,
+    on_grid,
+    read_curve,
+    smooth,
+    truncate,
+    with_start,
+)
 
 
 def _wrap(title: str) -> str:
@@ -39,13 +48,17 @@ def steps_label(x: float, _pos: object = None) -> str:
 
 
 def _runs_on_grid(
-    dirs: Sequence[str | Path], points: int, until_step: float | None, window: int
+    dirs: Sequence[str | Path],
+    points: int,
+    until_step: float | None,
+    window: int,
+    key: str = RETURN_KEY,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(grid [P], values [R, P])``: each run's curve, its measured start at step 0, cut
-    at ``until_step``, smoothed over ``window`` updates; None when no run has a point."""
+    """``(grid [P], values [R, P])``: each run's ``key`` curve, its measured start at step 0,
+    cut at ``until_step``, smoothed over ``window`` updates; None when no run has a point."""
     curves = []
     for d in dirs:
-        steps, values = truncate(*read_curve(d), until_step)
+        steps, values = truncate(*read_curve(d, key), until_step)
         if len(steps):
             steps, values = with_start(d, steps, smooth(values, window))
             curves.append((steps, values))
@@ -74,6 +87,7 @@ def plot_learning_curves(
     points: int = 200,
     until_step: float | None = None,
     window: int = 1,
+    key: str = RETURN_KEY,
 ) -> Path:
     """One line per group (method): the mean over its runs with a 95% t-interval band,
     against env steps, each run starting at its measured initial return where it has one.
@@ -85,15 +99,17 @@ def plot_learning_curves(
         points: Resolution of the common step grid.
         until_step: Plot each run only up to this step (default: to its end).
         window: Moving average over this many updates (1: none; the caption says so).
+        key: The ``metrics.csv`` column: the training return, or ``eval/return`` (the
+            periodic evaluation over whole episodes, ``--eval-every``).
     """
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     for label, dirs in groups.items():
-        drawn = _runs_on_grid(dirs, points, until_step, window)
+        drawn = _runs_on_grid(dirs, points, until_step, window, key)
         if drawn is not None:
             _draw(ax, *drawn, label)
     ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
     ax.set_xlabel("environment steps\n" + _caption(window), fontsize=9)
-    ax.set_ylabel("episodic return")
+    ax.set_ylabel("evaluation return" if key == EVAL_KEY else "episodic return (training)")
     ax.set_title(_wrap(title))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

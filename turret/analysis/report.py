@@ -392,7 +392,7 @@ def render(
     if m.get("about"):
         lines += [m["about"], ""]
     command = " ".join(
-        [f"turret report {c.root}", *(f"--include {d}" for d in c.include)]
+        [f"turret report --run {c.root}", *(f"--include {d}" for d in c.include)]
         + ([f"--budget {budget:.0f}"] if budget is not None else [])
         + ([f"--scratch {c.scratch}"] if c.scratch and c.scratch != m.get("scratch") else [])
         + [f"--threshold {t}={v:g}" for t, v in thresholds.items()]

@@ -19,12 +19,17 @@ worth hundreds of return; a control with std 1 would hide that.
 
 from __future__ import annotations
 
+import json
+import logging
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from turret.errors import CheckpointError, ConfigError
+
+log = logging.getLogger(__name__)
 
 
 def save_untrained(
@@ -34,6 +39,7 @@ def save_untrained(
     seed: int = 0,
     normaliser_from: str | None = None,
     log_std_from: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> Path:
     """Writes an untrained structured policy for ``env_id`` as ``run_dir/model.*``.
 
@@ -52,9 +58,10 @@ def save_untrained(
     if (run_dir / "model.json").exists():
         raise ConfigError(f"{run_dir} already holds a policy; choose a new --run-dir")
     spec = get_method("turret")
-    envs = make_vec_env(RunConfig(env=env_id, num_envs=1, seed=seed), spec)
+    kwargs = json.dumps(env_kwargs) if env_kwargs else ""
+    envs = make_vec_env(RunConfig(env=env_id, env_kwargs=kwargs, num_envs=1, seed=seed), spec)
     try:
-        info = env_info_of(envs, env_id)
+        info = env_info_of(envs, env_id, env_kwargs or {})
     finally:
         envs.close()
     torch.manual_seed(seed)
@@ -88,3 +95,36 @@ def save_untrained(
         untrained={"seed": seed, "normaliser_from": normaliser_from, "log_std_from": log_std_from},
     )
     return save_policy(run_dir / "model", policy, meta)
+
+
+def make_controls(controls: Iterable[Any]) -> list[Path]:
+    """Makes each ``turret.experiments.spec.Control`` whose directory holds no policy yet:
+    an untrained copy of its ``like`` (that policy's robot, env arguments and network;
+    seed 0; its normaliser, and its log-std with ``log_std``). Returns the paths made.
+
+    Raises:
+        CheckpointError: ``like`` is missing or not a structured policy.
+    """
+    from turret.algos.loading import source_meta
+    from turret.nn.structured import StructuredConfig
+    from turret.persist.config import from_dict
+
+    made = []
+    for c in {c.path: c for c in controls}.values():
+        if (Path(c.path) / "model.json").is_file():
+            continue
+        meta = source_meta(c.like)
+        if meta.get("method") != "turret":
+            raise CheckpointError(
+                f"control {c.path}: {c.like!r} is a {meta.get('method')!r} policy; an untrained "
+                "control copies a structured one (`turret train --method turret`)"
+            )
+        env = meta["env"]
+        model = from_dict(StructuredConfig, meta["model_config"])
+        log.info("making the control %s: an untrained copy of %s", c.path, c.like)
+        save_untrained(
+            env["env_id"], Path(c.path), model, 0, c.like, c.like if c.log_std else None,
+            env_kwargs=env.get("env_kwargs", {}),
+        )  # fmt: skip
+        made.append(Path(c.path))
+    return made

@@ -1,15 +1,16 @@
 """``turret demo``: TURRET transfer against learning from scratch, at one small budget.
 
 Trains the target robot twice with the same seed, budget and network (the default one
-with the sources' per-joint action decoder): with transfer from per-joint zoo sources (by
-default ``Centipede-6-pjl2m-tkl`` and ``Centipede-4-pjl2m-tkl``, whose head reads each
-joint's own ``h_v``, trained 2M steps inside PPO's trust region: the best zero-shot and
-fine-tuning sources the transfer study measured, docs/transfer_study.md;
-method ``turret-transfer``, its default preset ``finetune``) and from scratch (method
-``turret``), then plots both learning curves and reports jumpstart (the initial policy on
-whole episodes, ``jumpstart.json``), area under the curve and final return. Rerunning
-resumes (or skips) the runs already in ``out_dir``; if a source has been retrained since
-the transfer run started, the run keeps the source weights it saved and
+with the source's per-joint action decoder): with transfer (method ``turret-transfer``,
+its default preset ``finetune``: the target starts as the zoo's ``Centipede-6-pjl2m-tkl``,
+the best zero-shot and fine-tuning source the transfer study measured,
+docs/transfer_study.md) and from scratch (method ``turret``) at the transfer's initial std
+(``--init-parts std``), so that the runs differ in the source's weights only. Both are
+evaluated every ``eval_every`` updates over whole episodes; the plot and the summary are
+those evaluations, from the jumpstart (the initial policy on whole episodes,
+``jumpstart.json``) at step 0: area under the curve and final return. Rerunning resumes
+(or skips) the runs already in ``out_dir``; if a source has been retrained since the
+transfer run started, the run keeps the source weights it saved and
 ``DemoResult.changed_sources`` names the source (the CLI says how to rerun).
 """
 
@@ -22,16 +23,18 @@ from typing import Annotated, Any, NamedTuple
 
 import tyro
 
-from turret.analysis.metrics import summarize
+from turret.analysis.metrics import EVAL_KEY, RETURN_KEY, summarize
 from turret.analysis.plots import plot_learning_curves
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
 from turret.persist.config import RunConfig
 from turret.transfer.config import DEFAULT_TRANSFER_PRESET, TransferConfig, TransferPreset
+from turret.transfer.start import start_source
 
-#: The demo's sources when ``--source`` is not given: the local-head per-joint zoo entries
-#: at 2M steps, the reference ranges' budget (docs/spec.md §1).
-DEFAULT_SOURCES = ("Centipede-6-pjl2m-tkl", "Centipede-4-pjl2m-tkl")
+#: The demo's source when ``--source`` is not given: the local-head per-joint zoo entry at
+#: 2M steps, the reference ranges' budget (docs/spec.md §1). The default preset starts
+#: the target as the nearest source alone, so a second one would only be loaded.
+DEFAULT_SOURCES = ("Centipede-6-pjl2m-tkl",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,11 +46,16 @@ class DemoConfig:
     # Empty by default, not DEFAULT_SOURCES: an append action adds to its default, and a
     # user's --source must replace the shipped pair.
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Source policies (zoo names or run directories with one per-joint decoder, per_joint or per_joint_local; both runs use it); repeat the flag for several. None given: Centipede-6-pjl2m-tkl and Centipede-4-pjl2m-tkl."""
+    """Source policies (zoo names or run directories with one per-joint decoder, which both
+    runs use); repeat the flag for several. None given: Centipede-6-pjl2m-tkl."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
     """Transfer preset of the transfer run (see `turret transfer --help`)."""
     jumpstart_episodes: int = 8
-    """Episodes of each run's initial policy measured before training (its jumpstart)."""
+    """Episodes of each run's initial policy measured before training (its jumpstart), and of
+    each evaluation."""
+    eval_every: int = 2
+    """Evaluate each run every this many updates over whole episodes: the curves and the
+    summary are those evaluations (the training return sees few finished episodes)."""
     total_timesteps: int = 20_480
     """Environment steps of each of the two runs."""
     seed: int = 1
@@ -96,17 +104,34 @@ def demo_runs(cfg: DemoConfig) -> dict[str, tuple[RunConfig, Any]]:
         "seed": cfg.seed,
         "num_envs": cfg.num_envs,
         "jumpstart_episodes": cfg.jumpstart_episodes,
+        "eval_every": cfg.eval_every,
+        "eval_episodes": max(cfg.jumpstart_episodes, 1),
     }
     transfer = TransferConfig(sources=sources, preset=cfg.preset, target=net)
-    runs = {}
-    for label, method, model in (
-        (f"TURRET transfer ({cfg.preset})", "turret-transfer", transfer),
-        ("TURRET from scratch", "turret", net),
-    ):
-        run_dir = cfg.out_dir / method
+    transfer_run = RunConfig(method="turret-transfer", **common)
+    runs = {
+        f"TURRET transfer ({cfg.preset})": (transfer_run, transfer),
+        "TURRET from scratch": (
+            RunConfig(method="turret", **scratch_start(transfer, transfer_run), **common),
+            net,
+        ),
+    }
+    for label, (run_cfg, model) in runs.items():
+        run_dir = cfg.out_dir / run_cfg.method
         resume = (run_dir / "config.json").is_file()
-        runs[label] = (RunConfig(method=method, run_dir=run_dir, resume=resume, **common), model)
+        runs[label] = (dataclasses.replace(run_cfg, run_dir=run_dir, resume=resume), model)
     return runs
+
+
+def scratch_start(transfer: TransferConfig, run: RunConfig) -> dict[str, Any]:
+    """The from-scratch run's start: a fresh network at the initial std of the transfer's
+    target (``--init-parts std`` from the source it starts as, at the scale the preset
+    gives that start), so that the two runs differ in the source's weights only."""
+    start = start_source(transfer.sources, transfer.init_target, run)
+    if start is None:
+        return {}  # a fresh target: both start at the network's own std
+    scale = transfer.effective_run(run).init_std_scale
+    return {"init_from": start, "init_parts": "std", "init_std_scale": scale}
 
 
 def check_resumable(runs: dict[str, tuple[RunConfig, Any]], out_dir: Path) -> None:
@@ -124,7 +149,7 @@ def check_resumable(runs: dict[str, tuple[RunConfig, Any]], out_dir: Path) -> No
                 run_cfg, model_cfg,
                 f"{run_cfg.run_dir} holds a demo run with another config (another version's "
                 "defaults, or other options)",
-                f"Delete {out_dir} to run the demo afresh, or pass a new --out-dir.",
+                f"Delete {out_dir} to run the demo afresh, or pass a new --out.",
             )  # fmt: skip
 
 
@@ -164,11 +189,17 @@ def run_demo(
             raise TrainingStopped(result.stopped_by)
         changed += getattr(result.policy, "changed_sources", [])
     groups = {label: [run_cfg.run_dir] for label, (run_cfg, _) in runs.items()}
-    names = " + ".join(demo_sources(cfg))
+    transfer_cfg, transfer_model = next(iter(runs.values()))
+    start = start_source(transfer_model.sources, transfer_model.init_target, transfer_cfg)
+    origin = f"starting as {start}" if start else f"mixing {' + '.join(demo_sources(cfg))}"
+    key = EVAL_KEY if cfg.eval_every else RETURN_KEY
     png = plot_learning_curves(
         groups,
         cfg.out_dir / "demo_curve.png",
-        title=f"{cfg.target} from {names} vs scratch (seed {cfg.seed})",
+        title=f"{cfg.target}: TURRET transfer {origin} vs from scratch at its std (seed {cfg.seed})",
+        key=key,
     )
-    summary = {label: summarize(dirs, cfg.total_timesteps) for label, dirs in groups.items()}
+    summary = {
+        label: summarize(dirs, cfg.total_timesteps, key=key) for label, dirs in groups.items()
+    }
     return DemoResult(summary, png, changed)

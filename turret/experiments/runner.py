@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from turret.errors import CheckpointError, ConfigError
+from turret.experiments.controls import make_controls
 from turret.experiments.spec import ExperimentSpec, PlannedRun
 from turret.persist.checkpoint import atomic_write_json
 from turret.persist.provenance import code_version
@@ -204,10 +205,14 @@ def run_grid(
 
     Raises:
         ConfigError: a run directory holds a different config (nothing has started).
+        CheckpointError: a control's ``like`` policy is missing or not structured.
     """
     states = {r.key: run_state(r) for r in runs}  # every mismatch before any run starts
     results = [{"key": r.key, "status": "skipped"} for r in runs if states[r.key] == "finished"]
     queue = [r for r in runs if states[r.key] != "finished"]
+    made = make_controls(c for r in queue for c in r.controls)  # the noise sources they read
+    if made:
+        log.info("made %d control(s): %s", len(made), ", ".join(map(str, made)))
     # A Ray cluster schedules every run at once; elsewhere at most ``workers`` are in
     # flight, so that a stopped run can keep the queued ones from starting.
     unbounded = backend == "ray" and ray_address is not None and workers is None

@@ -13,7 +13,10 @@ A spec is one TOML file in ``turret/experiments/specs/`` (or any path). It names
   protocol), each with a budget, seeds, and optionally a subset of tasks and methods and
   ``run`` overrides;
 * ``scratch``: the label that learns from scratch, against which ``turret report``
-  computes transfer ratios.
+  computes transfer ratios;
+* ``controls``: untrained ("noise") policies that methods read as sources, each a path
+  with ``like`` (the trained policy it is an untrained copy of) and ``log_std``; the runner
+  makes the missing ones before any run starts, so a spec plans and runs from any directory.
 
 In a method's ``model`` and ``run`` strings, ``{target}`` stands for the task's target,
 ``{source}`` (or ``{source1}``, ``{source2}``, ...) for its first (K-th) source and
@@ -51,6 +54,20 @@ SCALES = ("smoke", "local", "paper")
 
 
 @dataclasses.dataclass(frozen=True)
+class Control:
+    """An untrained ("noise") policy a run reads as a source, made when missing: a fresh
+    network of ``like``'s architecture and robot, seed 0, with ``like``'s normaliser (and
+    log-std), as ``turret untrained --normaliser-from LIKE [--log-std-from LIKE]`` makes it."""
+
+    path: str
+    """Where it lives (relative paths: to the directory the grid runs from)."""
+    like: str
+    """The trained policy (zoo name or run directory) it is an untrained copy of."""
+    log_std: bool = False
+    """Also take ``like``'s log-std (the control of a fine-tune, which starts at it)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class PlannedRun:
     """One run of a grid: what ``turret.algos.ppo.train`` gets, and where it sits."""
 
@@ -62,6 +79,8 @@ class PlannedRun:
     run: RunConfig
     model: Any
     """The method's model config (``get_method(run.method).config_cls`` instance)."""
+    controls: tuple[Control, ...] = ()
+    """The spec's controls this run reads (the runner makes those that do not exist)."""
 
     @property
     def key(self) -> str:
@@ -87,6 +106,8 @@ class ExperimentSpec:
     scales: dict[str, dict[str, Any]]
     scratch: str | None
     path: Path
+    controls: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    """``{path: {"like": str, "log_std": bool}}`` before templates are filled."""
 
 
 def _safe(env_id: str) -> str:
@@ -117,7 +138,7 @@ def load_spec(name_or_path: str | Path) -> ExperimentSpec:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path} is not valid TOML: {e}") from e
     where = str(path)
-    _check_keys(data, {"name", "about", "tasks", "methods", "scales", "scratch"}, where)
+    _check_keys(data, {"name", "about", "tasks", "methods", "scales", "scratch", "controls"}, where)
     tasks: dict[str, tuple[str, ...]] = {}
     for t in data.get("tasks", []):
         _check_keys(t, {"target", "sources"}, f"{where} [[tasks]]")
@@ -173,8 +194,19 @@ def load_spec(name_or_path: str | Path) -> ExperimentSpec:
         raise ConfigError(
             f"{where}: scratch = {scratch!r} is not one of the methods {list(methods)}"
         )
+    controls = {}
+    for control, c in data.get("controls", {}).items():
+        _check_keys(c, {"like", "log_std"}, f"{where} [controls.{control!r}]")
+        if not isinstance(c.get("like"), str) or not isinstance(c.get("log_std", False), bool):
+            raise ConfigError(
+                f"{where} [controls]: {control!r} needs like = 'POLICY' (the trained policy it "
+                "is an untrained copy of) and optionally log_std = true"
+            )
+        controls[control] = {"like": c["like"], "log_std": c.get("log_std", False)}
     name = data.get("name", path.stem)
-    return ExperimentSpec(name, data.get("about", ""), tasks, methods, scales, scratch, path)
+    return ExperimentSpec(
+        name, data.get("about", ""), tasks, methods, scales, scratch, path, controls
+    )
 
 
 def _check_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
@@ -225,6 +257,23 @@ def _fill(value: Any, target: str, sources: tuple[str, ...]) -> Any:
     if isinstance(value, list):
         return [_fill(v, target, sources) for v in value]
     return value
+
+
+def _task_controls(spec: ExperimentSpec, target: str) -> dict[str, Control]:
+    """The spec's controls with ``target``'s templates filled, by path; each ``like``
+    resolved (an unknown policy fails here)."""
+    from turret.algos.loading import resolve_source
+
+    out = {}
+    for path, c in spec.controls.items():
+        try:
+            filled = _fill(path, target, spec.tasks[target])
+            like = _fill(c["like"], target, spec.tasks[target])
+        except ConfigError:
+            continue  # it names a source this task does not have: no method here reads it
+        resolve_source(like)
+        out[filled] = Control(filled, like, c["log_std"])
+    return out
 
 
 def scale_seeds(spec: ExperimentSpec, scale: str) -> list[int]:
@@ -282,6 +331,7 @@ def plan(
     out = Path(out)
     runs = []
     for target in tasks:
+        controls = _task_controls(spec, target)
         for label in labels:
             only = spec.methods[label]["tasks"]
             if only is not None and target not in only:
@@ -296,8 +346,11 @@ def plan(
                         f"{spec.path}: method {label!r} needs sources; task {target!r} has none"
                     )
                 model["sources"] = list(spec.tasks[target])
-            for source in [*model.get("sources", []), *filter(None, [m["run"].get("init_from")])]:
-                resolve_source(source)
+            read = [*model.get("sources", []), *filter(None, [m["run"].get("init_from")])]
+            for source in read:
+                if source not in controls:  # a control is made by the runner when missing
+                    resolve_source(source)
+            used = tuple(controls[s] for s in dict.fromkeys(read) if s in controls)
             try:
                 model_cfg = from_dict(method.config_cls, model, saved=False)
             except (TypeError, ValueError) as e:
@@ -314,7 +367,7 @@ def plan(
                     "total_timesteps": budget,
                     **({"device": device} if device is not None else {}),
                 }
-                p = PlannedRun(target, label, seed, None, model_cfg)  # type: ignore[arg-type]
+                p = PlannedRun(target, label, seed, None, model_cfg, used)  # type: ignore[arg-type]
                 fields["run_dir"] = str(out / p.key)
                 try:
                     run_cfg = from_dict(RunConfig, fields, saved=False)

@@ -33,7 +33,11 @@ class PPOConfig:
     anneal_lr: bool = True
     """Anneal the learning rate linearly to 0 over training."""
     lr_warmup: int = 0
-    """Warm the learning rate up linearly over this many first updates (update k at (k+1)/N of its rate). 0: off. For fine-tuning a trained policy it is not enough: on Hopper self-transfer the policy still collapsed once the rate was full (docs/transfer_study.md); --ppo.adaptive-kl keeps it."""
+    """Warm the learning rate up linearly over this many first updates (update k at (k+1)/N of its
+    rate). 0: off.
+
+    For fine-tuning a trained policy it is not enough: on Hopper self-transfer the policy still
+    collapsed once the rate was full (docs/transfer_study.md); --ppo.adaptive-kl keeps it."""
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 0.95
@@ -55,9 +59,20 @@ class PPOConfig:
     norm_adv: bool = True
     """Standardise advantages within each minibatch."""
     target_kl: float | None = None
-    """Stop an update's epochs early once an epoch's mean approx KL exceeds this (None: never); metrics.csv's losses/epochs counts the epochs run. 0.02 kept the structured network (method turret) in PPO's trust region in all five 2M-step sources (Hopper, HalfCheetah, Ant, Centipede-6, Centipede-4), where PPO's rate alone left it on Hopper and Centipede-6 (docs/transfer_study.md)."""
+    """Stop an update's epochs early once an epoch's mean approx KL exceeds this (None: never);
+    metrics.csv's losses/epochs counts the epochs run.
+
+    0.02 kept the structured network (method turret) in PPO's trust region in all five 2M-step
+    sources (Hopper, HalfCheetah, Ant, Centipede-6, Centipede-4), where PPO's rate alone left it on
+    Hopper and Centipede-6 (docs/transfer_study.md)."""
     adaptive_kl: float | None = None
-    """Adapt the learning rate after every minibatch to keep its approx. KL near this value (the KL-adaptive schedule of rl_games and legged_gym: divided by 1.5 when the KL exceeds twice the value, multiplied by 1.5 below half of it, kept between learning_rate / 1000 and learning_rate); replaces --ppo.anneal-lr. Meant for fine-tuning a trained policy, whose small std makes PPO's steps large (docs/transfer_study.md). None: off."""
+    """Adapt the learning rate after every minibatch to keep its approx. KL near this value
+    (the KL-adaptive schedule of rl_games and legged_gym); replaces --ppo.anneal-lr. Meant for
+    fine-tuning a trained policy. None: off.
+
+    The rate is divided by 1.5 when the KL exceeds twice the value, multiplied by 1.5 below half of
+    it, and kept between learning_rate / 1000 and learning_rate. A trained policy's small std makes
+    PPO's steps large (docs/transfer_study.md)."""
     adam_eps: float = 1e-5
     """Adam epsilon."""
     norm_obs: bool = True
@@ -91,13 +106,22 @@ class RunConfig:
     run_dir: Path | None = None
     """Run directory (default: runs/ENV__METHOD__sSEED)."""
     resume: bool = False
-    """Continue the run in --run-dir from its last checkpoint."""
+    """Continue the run in the run directory (--out) from its last checkpoint."""
     init_from: str | None = None
-    """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever they fit; RUN/init_from.json lists what was copied (docs/transfer.md). On the source's own robot add --ppo.adaptive-kl 0.01: at PPO's usual rate the first updates wreck a trained policy (docs/transfer_study.md); `turret transfer`'s default preset does so by itself (--own-robot-kl)."""
+    """Fine-tune: start from this trained policy's weights (a run directory or zoo name) wherever
+    they fit; RUN/init_from.json lists what was copied. On the source's own robot add
+    --ppo.adaptive-kl 0.01: PPO's usual rate wrecks a trained policy in its first updates.
+
+    docs/transfer.md and docs/transfer_study.md; `turret transfer`'s default preset sets the
+    adaptive rate by itself."""
     init_parts: InitParts = "all"
     """What --init-from copies: all (every weight whose role exists in the source), G (the structured network's representation models, normaliser and log-std; both heads fresh) or std (only the log-std: from scratch at a start's initial std, the fair control of a transfer). Needs --init-from and --method turret (docs/transfer.md)."""
     init_std_scale: float = 1.0
-    """Multiply the action std that a start from a trained policy copies (--init-from, or a transfer's init_target) by this; 1 keeps the source's. Below 1 the first rollouts sample nearer the source's mean action: a std tuned on the source's robot makes a bigger robot fall (docs/transfer_study.md). Needs a start."""
+    """Multiply the action std that a start from a trained policy copies (--init-from, or a
+    transfer's init_target) by this; 1 keeps the source's. Needs a start.
+
+    Below 1 the first rollouts sample nearer the source's mean action: a std tuned on the source's
+    robot makes a bigger robot fall (docs/transfer_study.md)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always after the last)."""
     env_threads: int = 0
@@ -105,11 +129,32 @@ class RunConfig:
     torch_threads: int = 1
     """torch intra-op threads, and numpy's BLAS threads during training (1 is fastest for small networks on few cores)."""
     device: Literal["cpu", "cuda", "auto"] = "cpu"
-    """Where the networks train: cpu (fastest for these small networks with few envs), cuda, or auto (cuda if torch sees a GPU). Environments always step on the CPU. A run may resume on another device; its numbers then differ from an uninterrupted run's in the last bits (other kernels, another sampling RNG)."""
+    """Where the networks train: cpu (fastest for these small networks with few envs), cuda, or auto
+    (cuda if torch sees a GPU). Environments always step on the CPU.
+
+    A run may resume on another device; its numbers then differ from an uninterrupted run's in the
+    last bits (other kernels, another sampling RNG)."""
     compile: bool = False
-    """torch.compile the structured networks' representation models G (method turret and the transfer): the same math, 20-60 s of compiling at the start, then faster minibatches and rollouts (docs/structured_policy.md); off by default since short runs lose. Methods without it ignore it."""
+    """torch.compile the structured networks' representation models G (method turret and the
+    transfer): the same math, 20-60 s of compiling at the start, then faster minibatches and
+    rollouts. Methods without it ignore it.
+
+    Off by default since short runs lose (docs/structured_policy.md)."""
     jumpstart_episodes: int = 0
-    """Before the first update, run this many whole episodes of the initial policy (sampling, as in training, on envs and an RNG of their own, so training is unchanged) and write their returns to RUN/jumpstart.json: a transfer's jumpstart without the bias of the first update's few, mostly short, finished episodes. 0 = off."""
+    """Before the first update, run this many whole episodes of the initial policy and write their
+    returns to RUN/jumpstart.json (training is unchanged). 0 = off.
+
+    They sample, as training does, on envs and an RNG of their own: a transfer's jumpstart without
+    the bias of the first update's few, mostly short, finished episodes."""
+    eval_every: int = 0
+    """Every this many updates (and after the last), run --eval-episodes whole episodes of the
+    policy and log their mean return as metrics.csv's eval/return. 0 = off.
+
+    Like the jumpstart, they sample on envs and an RNG of their own, so training is unchanged;
+    with --jumpstart-episodes the jumpstart is the curve's point at step 0. The training
+    return counts only the episodes that end inside an update: few once a robot walks."""
+    eval_episodes: int = 8
+    """Episodes of each --eval-every evaluation."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters."""
 
@@ -205,6 +250,11 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(
             f"--init-parts {cfg.init_parts} says what --init-from copies, and this run starts "
             "from none: add --init-from, or leave --init-parts at all"
+        )
+    if cfg.eval_every < 0 or cfg.eval_episodes < 1:
+        raise ConfigError(
+            f"--eval-every must be >= 0 updates (0 = off) and --eval-episodes >= 1, got "
+            f"{cfg.eval_every} and {cfg.eval_episodes}"
         )
     if cfg.jumpstart_episodes < 0:
         raise ConfigError(

@@ -42,3 +42,23 @@ def own_robot_start(sources: tuple[str, ...], init_target: bool, run: RunConfig)
         return None
     start = nearest_source([e["action_dim"] for e in envs], envs[own.index(True)]["action_dim"])
     return starts[start] if own[start] else None
+
+
+def start_source(sources: tuple[str, ...], init_target: bool, run: RunConfig) -> str | None:
+    """The policy the target of ``run`` starts as: ``run.init_from``, else with
+    ``init_target`` the source nearest in number of actions (as ``make_transfer_policy``
+    picks it), else None (a fresh target). Read from checkpoint metadata and the target env.
+    """
+    if run.init_from:
+        return run.init_from
+    if not (init_target and sources):
+        return None
+    from turret.envs.registry import make
+
+    env = make(run.env, **run.env_kwargs_dict)
+    try:
+        action_dim = int(env.action_space.shape[0])
+    finally:
+        env.close()
+    dims = [source_meta(s)["env"]["action_dim"] for s in sources]
+    return sources[nearest_source(dims, action_dim)]
