@@ -234,3 +234,12 @@ def test_sb3_ppo_runs_on_turret_env():
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert action.shape == (env.unwrapped.model.nu,)
+
+
+def test_the_registrys_standard_names_are_the_standard_robots():
+    """``import turret`` registers the Gymnasium robots by name without importing MuJoCo;
+    the names must be those ``turret.envs.standard`` builds."""
+    from turret.envs.registry import STANDARD_NAMES
+    from turret.envs.standard import STANDARD_ROBOTS
+
+    assert tuple(STANDARD_ROBOTS) == STANDARD_NAMES

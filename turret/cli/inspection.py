@@ -185,7 +185,7 @@ class CurvesConfig:
     """``turret curves --run LABEL=DIR,DIR ... --out PNG``."""
 
     run: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """``LABEL=RUN_DIR[,RUN_DIR...]``: one curve (mean +- std over its runs); repeatable."""
+    """``LABEL=RUN_DIR[,RUN_DIR...]``: one curve (the mean over its runs, a 95% t-interval band); repeatable."""
     out: Path = Path("curves.png")
     """PNG to write."""
     title: str = ""

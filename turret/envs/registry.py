@@ -15,10 +15,12 @@ import re
 
 import gymnasium as gym
 
-from turret.envs.standard import STANDARD_ROBOTS
 from turret.errors import UnknownEnvError
 
 NAMESPACE = "turret"
+#: The Gymnasium v5 robots, by name (``turret.envs.standard.STANDARD_ROBOTS``'s keys; named
+#: here so that registering them, at ``import turret``, does not import MuJoCo).
+STANDARD_NAMES = ("Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid")
 MAX_EPISODE_STEPS = 1000
 PAPER_CENTIPEDES = (4, 6, 8, 10, 12, 16, 20)
 _REGISTERED_CENTIPEDES = range(2, 41)
@@ -64,7 +66,7 @@ def register_envs() -> None:
     """Registers every turret robot with Gymnasium (idempotent)."""
     for n in _REGISTERED_CENTIPEDES:
         _register_centipede(n)
-    for robot in STANDARD_ROBOTS:
+    for robot in STANDARD_NAMES:
         _register(f"{NAMESPACE}/{robot}-v0", "_standard_entry", robot=robot)
     _register(f"{NAMESPACE}/MJCF-v0", "_mjcf_entry")
 
@@ -76,7 +78,7 @@ def list_robots() -> list[tuple[str, str]]:
         for n in PAPER_CENTIPEDES
     ]
     rows += [
-        (r, f"Gymnasium {r}-v5 (model, reward, termination unchanged)") for r in STANDARD_ROBOTS
+        (r, f"Gymnasium {r}-v5 (model, reward, termination unchanged)") for r in STANDARD_NAMES
     ]
     return rows
 
@@ -102,10 +104,10 @@ def resolve(env_id: str) -> tuple[str, dict]:
             )
         return _register_centipede(n), {}
     name = env_id.removeprefix(f"{NAMESPACE}/").removesuffix("-v0").removesuffix("-v5")
-    if name in STANDARD_ROBOTS:
+    if name in STANDARD_NAMES:
         return f"{NAMESPACE}/{name}-v0", {}
     known = [r for r, _ in list_robots()]
-    close = difflib.get_close_matches(env_id, [*known, *(f"{k}-v5" for k in STANDARD_ROBOTS)], n=3)
+    close = difflib.get_close_matches(env_id, [*known, *(f"{k}-v5" for k in STANDARD_NAMES)], n=3)
     hint = f" Did you mean {', '.join(close)}?" if close else ""
     raise UnknownEnvError(
         f"unknown env id {env_id!r}.{hint} Known robots: {', '.join(known)} "
