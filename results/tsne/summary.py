@@ -15,11 +15,18 @@ for path in sorted(Path("results/tsne").glob("*/*__s*.json")):
         rows[task, arm, d["source"]].append(d)
 print("| task | method | source | seeds | pairs | D | D_rel | D_embedding_rel |")
 print("|---|---|---|---:|---|---|---|---|")
+
+
+def cell(ds: list[dict], key: str, digits: int) -> str:
+    """The mean of ``key`` over seeds, then each seed's value."""
+    vals = [d[key] for d in ds]
+    mean = sum(vals) / len(vals)
+    return f"{mean:.{digits}f} ({' / '.join(f'{v:.{digits}f}' for v in vals)})"
+
+
 for (task, arm, source), ds in rows.items():
-    def cell(key, digits):
-        vals = [d[key] for d in ds]
-        mean = sum(vals) / len(vals)
-        return f"{mean:.{digits}f} ({' / '.join(f'{v:.{digits}f}' for v in vals)})"
     pairs = " / ".join(str(d["pairs"]) for d in ds)
-    print(f"| {task} | {arm} | {source} | {len(ds)} | {pairs} | {cell('D', 2)} | "
-          f"{cell('D_rel', 3)} | {cell('D_embedding_rel', 3)} |")
+    print(
+        f"| {task} | {arm} | {source} | {len(ds)} | {pairs} | {cell(ds, 'D', 2)} | "
+        f"{cell(ds, 'D_rel', 3)} | {cell(ds, 'D_embedding_rel', 3)} |"
+    )
