@@ -35,13 +35,8 @@ def early_stop_fraction(run_dir: str | Path) -> float:
     ``losses/epochs`` below the run's ``update_epochs``. NaN if the run logs no epochs."""
     path = Path(run_dir)
     epochs = json.loads((path / "config.json").read_text())["run"]["ppo"].get("update_epochs", 10)
-    _, done = read_curve(path, "losses/epochs") if _has_column(path, "losses/epochs") else ([], [])
-    return float(np.mean(np.asarray(done) < epochs)) if len(done) else float("nan")
-
-
-def _has_column(run_dir: Path, key: str) -> bool:
-    with (run_dir / "metrics.csv").open(newline="") as f:
-        return key in next(csv.reader(f), [])
+    _, done = read_curve(path, "losses/epochs")  # empty when the run logs no epochs
+    return float(np.mean(done < epochs)) if len(done) else float("nan")
 
 
 def truncate(

@@ -189,8 +189,7 @@ def run_demo(
             raise TrainingStopped(result.stopped_by)
         changed += getattr(result.policy, "changed_sources", [])
     groups = {label: [run_cfg.run_dir] for label, (run_cfg, _) in runs.items()}
-    transfer_cfg, transfer_model = next(iter(runs.values()))
-    start = start_source(transfer_model.sources, transfer_model.init_target, transfer_cfg)
+    start = runs["TURRET from scratch"][0].init_from  # scratch_start: the transfer's start
     origin = f"starting as {start}" if start else f"mixing {' + '.join(demo_sources(cfg))}"
     key = EVAL_KEY if cfg.eval_every else RETURN_KEY
     png = plot_learning_curves(
