@@ -194,3 +194,35 @@ def test_report_methods_selects_labels_and_names_unknown_ones(tmp_path):
     assert "--methods a --methods c" in text
     with pytest.raises(ConfigError, match=r"--methods \['z'\]: no run has that label"):
         write_report(tmp_path, methods=("a", "z"))
+
+
+def _with_omega(path: Path, omega_rows: list[list[float]], names=("A", "B")) -> None:
+    """Adds ``transfer/omega_*`` columns (and their entropy) to a fake run's metrics."""
+    lines = (path / "metrics.csv").read_text().splitlines()
+    keys = [f"transfer/omega_{i}_{n}" for i, n in enumerate(names)]
+    lines[0] += "," + ",".join([*keys, "transfer/omega_entropy"])
+    for i, w in enumerate(omega_rows, start=1):
+        h = -sum(x * np.log(x) for x in w) if np.isfinite(w).all() else float("nan")
+        lines[i] += "," + ",".join(str(x) for x in [*w, h])
+    (path / "metrics.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_the_report_puts_omega_of_the_first_half_beside_the_returns(tmp_path):
+    nan = float("nan")
+    # 4 updates of 100 steps, budget 400: the first half is updates 1-2
+    one = _fake_run(tmp_path, "T", "multi", 1, [1.0, 2.0, 3.0, 4.0])
+    _with_omega(one, [[0.9, 0.1], [0.7, 0.3], [0.5, 0.5], [nan, nan]])
+    two = _fake_run(tmp_path, "T", "multi", 2, [1.0, 2.0, 3.0, 4.0])
+    _with_omega(two, [[0.8, 0.2], [nan, nan], [nan, nan], [nan, nan]])  # weighed once
+    _fake_run(tmp_path, "T", "scratch", 1, [1.0, 1.0, 1.0, 1.0])
+    rows, _ = task_table(discover(tmp_path), "scratch", None)
+    multi = next(r for r in rows if r["label"] == "multi")
+    assert multi["omega"] == pytest.approx([(0.8 + 0.8) / 2, (0.2 + 0.2) / 2])
+    h = lambda *w: -sum(x * np.log(x) for x in w)  # noqa: E731
+    expected = ((h(0.9, 0.1) + h(0.7, 0.3)) / 2 + h(0.8, 0.2)) / 2
+    assert multi["omega_entropy"] == pytest.approx(expected)
+    assert "omega" not in next(r for r in rows if r["label"] == "scratch")
+    text = write_report(tmp_path, scratch="scratch").read_text()
+    assert f"| 0.80 / 0.20 (H {expected:.2f} of 0.69) |" in text
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert summary["T"]["methods"]["multi"]["omega_first_half"] == pytest.approx([0.8, 0.2])

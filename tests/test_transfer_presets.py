@@ -270,10 +270,17 @@ def test_every_transfer_option_of_the_command_reaches_the_config():
     cfg = transfer_config(TransferCommand(env="Hopper", source=("a", "b"), model=model, **given))
     assert cfg.sources == ("a", "b") and cfg.target == model
     assert {k: getattr(cfg, k) for k in given} == given
+    # the distillation acts beside a target that acts alone (p = 1), so on another preset
+    kick = {
+        "preset": "multi", "start_rule": "nearest", "rank_episodes": 3, "kickstart": 0.5,
+        "kickstart_fraction": 0.3, "kickstart_omega": "value",
+    }  # fmt: skip
+    cfg = transfer_config(TransferCommand(env="Hopper", source=("a",), model=model, **kick))
+    assert {k: getattr(cfg, k) for k in kick} == kick
     # the options of the command that configure TURRET's transfer are all covered above
     from turret.cli.training import _TURRET_ONLY
 
-    assert set(_TURRET_ONLY) - {"init_from", "init_std_scale", "model"} == set(given)
+    assert set(_TURRET_ONLY) - {"init_from", "init_std_scale", "model"} == set(given) | set(kick)
     from turret.cli.training import _transfer_run
 
     run = _transfer_run(TransferCommand(env="Hopper", init_from="a", init_std_scale=0.4))

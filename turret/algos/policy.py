@@ -12,8 +12,9 @@ Both must be functions of the training state alone so that a resumed run matches
 A policy that defines ``rollout_aux(obs [B, ...]) -> Tensor [B, K] | None`` computes
 per-sample inputs once per rollout (a transfer's frozen sources); PPO shuffles them with
 their samples and passes them to ``evaluate_actions(obs, actions, aux)``. A policy that
-defines ``auxiliary_loss(obs [B, ...]) -> Tensor | None`` has that scalar added to each
-minibatch's PPO loss, right after ``evaluate_actions`` on the same ``obs`` (CAT's losses).
+defines ``auxiliary_loss(obs [B, ...], aux [B, K] | None) -> Tensor | None`` has that scalar
+added to each minibatch's PPO loss, right after ``evaluate_actions`` on the same ``obs`` (CAT's
+losses, a transfer's distillation).
 
 Methods are registered by name with ``register_method(MethodSpec(...))``; ``get_method``
 finds them (see ``BUILTIN_METHOD_MODULES``), also by another name (``METHOD_ALIASES``:

@@ -557,9 +557,9 @@ def minibatch_gradients(
     """The PPO loss pieces of one minibatch, with the loss's gradients added to ``.grad``.
 
     Autograd through ``evaluate_actions`` and ``ppo_loss``, plus the policy's own losses where
-    it defines ``auxiliary_loss(obs) -> Tensor | None`` (CAT's), unless the policy
-    differentiates itself (``ppo_gradients``: the MLP baseline, tested to match autograd;
-    numpy, so on the CPU only).
+    it defines ``auxiliary_loss(obs, aux) -> Tensor | None`` (CAT's, a transfer's distillation),
+    unless the policy differentiates itself (``ppo_gradients``: the MLP baseline, tested to
+    match autograd; numpy, so on the CPU only).
     """
     if hasattr(policy, "ppo_gradients") and obs.device.type == "cpu":
         return policy.ppo_gradients(obs, actions, old_logprob, advantages, returns, old_values, p)
@@ -569,6 +569,6 @@ def minibatch_gradients(
         clip_coef=p.clip_coef, vf_coef=p.vf_coef, ent_coef=p.ent_coef, norm_adv=p.norm_adv,
         old_values=old_values, clip_vloss=p.clip_vloss,
     )  # fmt: skip
-    extra = policy.auxiliary_loss(obs) if hasattr(policy, "auxiliary_loss") else None
+    extra = policy.auxiliary_loss(obs, aux) if hasattr(policy, "auxiliary_loss") else None
     (out.loss if extra is None else out.loss + extra).backward()
     return out

@@ -11,8 +11,11 @@ import csv
 import json
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
+
+from turret.errors import CheckpointError
 
 RETURN_KEY = "charts/episodic_return"
 #: The periodic evaluation's mean return over whole episodes (``--eval-every``).
@@ -37,6 +40,65 @@ def early_stop_fraction(run_dir: str | Path) -> float:
     epochs = json.loads((path / "config.json").read_text())["run"]["ppo"].get("update_epochs", 10)
     _, done = read_curve(path, "losses/epochs")  # empty when the run logs no epochs
     return float(np.mean(done < epochs)) if len(done) else float("nan")
+
+
+#: ``metrics.csv`` columns of a transfer's source weights: ``transfer/omega_{i}_{robot}``.
+OMEGA_PREFIX = "transfer/omega_"
+OMEGA_ENTROPY_KEY = "transfer/omega_entropy"
+
+
+def omega_first_half(run_dir: str | Path) -> tuple[np.ndarray, float] | None:
+    """A transfer run's mean omega per source ``[S]`` and omega's mean entropy (nats) over the
+    updates in the first half of its budget where the sources were weighed (p < 1, or the
+    distillation on); None for a run that logs no omega or never weighed its sources."""
+    try:
+        t = training_omega(run_dir)
+    except CheckpointError:
+        return None
+    half = json.loads((Path(run_dir) / "config.json").read_text())["run"]["total_timesteps"] / 2
+    weighed = (t.steps <= half) & np.isfinite(t.omega).all(1)
+    if not weighed.any():
+        return None
+    return t.omega[weighed].mean(0), float(np.nanmean(t.entropy[weighed]))
+
+
+class TrainingOmega(NamedTuple):
+    """Each update's mean omega over its rollout (``metrics.csv``)."""
+
+    steps: np.ndarray
+    """``[U]`` environment steps."""
+    omega: np.ndarray
+    """``[U, S]``; NaN rows where the sources were not weighed (p = 1, distillation off)."""
+    entropy: np.ndarray
+    """``[U]`` omega's mean entropy over the rollout (nats; ``log S`` is uniform)."""
+    beta: np.ndarray | None
+    """``[U]`` the distillation's weight (``--kickstart``), or None."""
+
+
+def training_omega(run: str | Path) -> TrainingOmega:
+    """A transfer run's mean omega per update (``transfer/omega_{i}_{robot}`` of
+    ``metrics.csv``, by source index) and its distillation weight
+    (``transfer/kickstart_beta``) where it has one.
+
+    Raises:
+        CheckpointError: the run logs no omega (not a run of ``turret transfer``).
+    """
+    with (Path(run) / "metrics.csv").open(newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        fields = reader.fieldnames or []
+    index = {k: k[len(OMEGA_PREFIX) :].split("_")[0] for k in fields if k.startswith(OMEGA_PREFIX)}
+    keys = sorted((k for k, i in index.items() if i.isdigit()), key=lambda k: int(index[k]))
+    if not keys:
+        raise CheckpointError(f"{run}/metrics.csv has no omega: not a run of `turret transfer`")
+    number = lambda r, k: float(r.get(k) or "nan")  # noqa: E731
+    beta = np.array([number(r, "transfer/kickstart_beta") for r in rows])
+    return TrainingOmega(
+        np.array([float(r["global_step"]) for r in rows]),
+        np.array([[number(r, k) for k in keys] for r in rows]).reshape(len(rows), len(keys)),
+        np.array([number(r, OMEGA_ENTROPY_KEY) for r in rows]),
+        beta if np.isfinite(beta).any() else None,
+    )
 
 
 def truncate(

@@ -16,6 +16,7 @@ from matplotlib.ticker import FuncFormatter
 from turret.analysis.metrics import (
     EVAL_KEY,
     RETURN_KEY,
+    TrainingOmega,
     mean_ci,
     on_grid,
     read_curve,
@@ -116,18 +117,48 @@ def plot_learning_curves(
     return _save(fig, out)
 
 
-def plot_omega(omega: np.ndarray, names: Sequence[str], out: str | Path, title: str) -> Path:
-    """``omega [T, S]`` of one episode: which source the target listens to, step by step."""
-    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=120)
+def plot_omega(
+    omega: np.ndarray,
+    names: Sequence[str],
+    out: str | Path,
+    title: str,
+    training: TrainingOmega | None = None,
+) -> Path:
+    """``omega [T, S]`` of one episode: which source the target listens to, step by step;
+    with ``training``, a second panel of each update's mean omega over training (and the
+    distillation's weight, where the run has one)."""
+    panels = 1 if training is None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(7 * panels, 3.6), dpi=120, squeeze=False)
+    ax = axes[0, 0]
     steps = np.arange(len(omega))
     ax.stackplot(steps, omega.T, labels=list(names), alpha=0.85)
     ax.set_xlim(0, max(len(omega) - 1, 1))
     ax.set_ylim(0, 1)
-    ax.set_xlabel("time step")
+    ax.set_xlabel("time step of the episode")
     ax.set_ylabel("omega (source weight)")
     ax.set_title(_wrap(title))
     ax.legend(loc="upper right", fontsize=8)
+    if training is not None:
+        _draw_training_omega(axes[0, 1], training, names)
     return _save(fig, out)
+
+
+def _draw_training_omega(ax, training: TrainingOmega, names: Sequence[str]) -> None:
+    on = np.isfinite(training.omega).all(1)
+    steps, omega = training.steps[on], training.omega[on]
+    if len(steps):
+        ax.stackplot(steps, omega.T, labels=list(names), alpha=0.85)
+    ax.set_xlim(0, max(float(training.steps[-1]), 1.0))
+    ax.set_ylim(0, 1)
+    ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+    ax.set_xlabel("environment steps (blank: the sources are no longer weighed)")
+    ax.set_ylabel("mean omega of the update's rollout")
+    ax.set_title("over training")
+    if training.beta is not None:
+        twin = ax.twinx()
+        twin.plot(training.steps, training.beta, color="black", linestyle="--", label="beta")
+        twin.set_ylabel("distillation weight beta (dashed)")
+        twin.set_ylim(0, max(float(np.nanmax(training.beta)), 1e-9) * 1.05)
 
 
 def _styles(labels: Sequence[str]) -> dict[str, dict[str, object]]:

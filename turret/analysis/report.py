@@ -43,6 +43,7 @@ from turret.analysis.metrics import (
     area_under_curve,
     early_stop_fraction,
     final_return,
+    omega_first_half,
     read_curve,
     run_jumpstart,
     truncate,
@@ -178,6 +179,7 @@ def task_table(
             "running": sum(r.status == "running" for r in mine),
             "steps": min(min(r.steps, budget or r.steps) for r in mine),
             "early_stops": _mean_finite([early_stop_fraction(p) for p in paths[lb]]),
+            **_omega_row([omega_first_half(p) for p in paths[lb]]),
         }
         for metric, vals in per_run[lb].items():
             row[metric] = iqm_ci(vals)
@@ -192,6 +194,25 @@ def task_table(
             row["transfer_ratio"] = (row["auc"][0] - ref) / abs(ref) if ref else float("nan")
         rows.append(row)
     return rows, threshold
+
+
+def _omega_row(per_run: list[tuple[np.ndarray, float] | None]) -> dict[str, Any]:
+    """``omega`` (the mean over runs of each source's mean weight in the first half of
+    training) and ``omega_entropy`` (likewise, nats), where the runs weighed their sources."""
+    found = [x for x in per_run if x is not None]
+    if not found or len({len(w) for w, _ in found}) != 1:
+        return {}
+    return {
+        "omega": np.mean([w for w, _ in found], axis=0),
+        "omega_entropy": float(np.mean([h for _, h in found])),
+    }
+
+
+def _omega_cell(row: dict[str, Any]) -> str:
+    if "omega" not in row:
+        return "-"
+    weights = " / ".join(f"{w:.2f}" for w in row["omega"])
+    return f"{weights} (H {row['omega_entropy']:.2f} of {np.log(len(row['omega'])):.2f})"
 
 
 def aggregate_final(
@@ -317,6 +338,9 @@ def summary(
             for k in ("time_to_threshold", "reached", "at_start", "transfer_ratio", "early_stops"):
                 if k in row:
                     entry[k] = _number(row[k])
+            if "omega" in row:
+                entry["omega_first_half"] = [_number(w) for w in row["omega"]]
+                entry["omega_entropy_first_half"] = _number(row["omega_entropy"])
             labels[row["label"]] = entry
         thr = used[task]
         out[task] = {"threshold": None if thr is None else _number(thr), "methods": labels}
@@ -330,8 +354,8 @@ def _task_lines(task: str, rows: list[dict[str, Any]], thr: float | None, given:
         how = "given" if given else "scratch's mean final return"
         lines += [f"Threshold: {thr:.1f} ({how})", ""]
     lines += [
-        "| method | runs (finished) | steps | jumpstart | AUC | final return | time to threshold | transfer ratio | updates stopped early |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| method | runs (finished) | steps | jumpstart | AUC | final return | time to threshold | transfer ratio | updates stopped early | omega, first half (entropy) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for row in rows:
         state = f"{row['runs']} ({row['finished']})" + (
@@ -346,7 +370,8 @@ def _task_lines(task: str, rows: list[dict[str, Any]], thr: float | None, given:
         early = f"{row['early_stops']:.0%}" if np.isfinite(row["early_stops"]) else "-"
         lines.append(
             f"| {row['label']} | {state} | {row['steps']:,.0f} | {_fmt(row['jumpstart'])} | "
-            f"{_fmt(row['auc'])} | {_fmt(row['final'])} | {ttt} | {ratio} | {early} |"
+            f"{_fmt(row['auc'])} | {_fmt(row['final'])} | {ttt} | {ratio} | {early} | "
+            f"{_omega_cell(row)} |"
         )
     low = [f"{r['label']} ({r['at_start']}/{r['runs']})" for r in rows if r.get("at_start")]
     if low:

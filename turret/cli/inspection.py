@@ -152,9 +152,10 @@ class OmegaConfig:
 
 
 def omega_command(cfg: OmegaConfig) -> None:
-    """Plot which source the target listens to (omega_i) over one episode."""
+    """Plot which source the target listens to (omega_i) over one episode and over training."""
     import numpy as np
 
+    from turret.analysis.metrics import training_omega
     from turret.analysis.omega import rollout_omega
     from turret.analysis.plots import plot_omega
 
@@ -167,7 +168,7 @@ def omega_command(cfg: OmegaConfig) -> None:
     reweighed = "" if cfg.temperature is None else f" at tau {cfg.temperature:g}"
     reweighed += "" if cfg.distance is None else f" ({cfg.distance} d^2)"
     title = f"{Path(cfg.run).name}: omega{reweighed} over one episode, return {ret:.1f}"
-    plot_omega(omega, labels, out, title)
+    plot_omega(omega, labels, out, title, training_omega(cfg.run))
     means = ", ".join(f"{n} {m:.2f}" for n, m in zip(names, np.mean(omega, 0), strict=True))
     print(f"{len(omega)} steps, return {ret:.1f}; mean omega{reweighed}: {means}")
     for i, name in enumerate(names):

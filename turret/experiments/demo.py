@@ -127,7 +127,9 @@ def scratch_start(transfer: TransferConfig, run: RunConfig) -> dict[str, Any]:
     """The from-scratch run's start: a fresh network at the initial std of the transfer's
     target (``--init-parts std`` from the source it starts as, at the scale the preset
     gives that start), so that the two runs differ in the source's weights only."""
-    start = start_source(transfer.sources, transfer.init_target, run)
+    start = start_source(
+        transfer.sources, transfer.init_target, run, transfer.start_rule, transfer.rank_episodes
+    )
     if start is None:
         return {}  # a fresh target: both start at the network's own std
     scale = transfer.effective_run(run).init_std_scale

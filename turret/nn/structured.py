@@ -224,12 +224,19 @@ class TurretPolicy(nn.Module):
         Equals ``distribution(obs).log_prob(actions).sum(-1)``, ``.entropy().sum(-1)`` and
         ``value(obs)`` on the bound robot.
         """
+        return self.evaluate_actions_and_mean(obs, actions)[:3]
+
+    def evaluate_actions_and_mean(
+        self, obs: Tensor, actions: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``evaluate_actions`` plus the action means ``[B, A]`` it computed (for a loss on
+        them, as a transfer's distillation toward its sources)."""
         x = self.normalize(obs)
         s_emb, head_in = self.actor.features(x, self.graph)
         mean = self.actor.head(head_in)
         s_val = s_emb if self.shared_representation else self.critic.embed(x, self.graph)
         log_prob, entropy = gaussian_log_prob_entropy(mean, self.log_std, actions)
-        return log_prob, entropy, self.critic.head(s_val).squeeze(-1)
+        return log_prob, entropy, self.critic.head(s_val).squeeze(-1), mean
 
     def actor_outputs(
         self,

@@ -268,9 +268,10 @@ class CATPolicy(nn.Module):
         return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), value
 
     # ------------------------------------------------------------------ extra losses
-    def auxiliary_loss(self, obs: Tensor) -> Tensor | None:
+    def auxiliary_loss(self, obs: Tensor, aux: Tensor | None = None) -> Tensor | None:
         """PPO hook: CAT's extra losses on a minibatch ``obs [B, D]`` (None once the
-        teachers are dropped). Reuses the forward pass ``evaluate_actions`` just made."""
+        teachers are dropped; ``aux`` is unused). Reuses the forward pass ``evaluate_actions``
+        just made."""
         if not self.teachers_active:
             return None
         if self._cache is None or self._cache[0] is not obs:

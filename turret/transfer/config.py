@@ -29,6 +29,16 @@ _PAPER: dict[str, object] = {
     "init_target": False,
     "own_robot_kl": 0.0,
     "new_robot_std_scale": 1.0,
+    "start_rule": "nearest",
+    "kickstart": 0.0,
+    "kickstart_fraction": 0.5,
+}
+_FINETUNE: dict[str, object] = {
+    **_PAPER,
+    "p_start": 1.0,
+    "init_target": True,
+    "own_robot_kl": 0.01,
+    "new_robot_std_scale": 0.6,
 }
 TRANSFER_PRESETS: dict[str, dict[str, object]] = {
     "paper": _PAPER,
@@ -37,16 +47,14 @@ TRANSFER_PRESETS: dict[str, dict[str, object]] = {
     # PPO's rate, except with a start trained on the target's own robot: the KL-adaptive
     # rate keeps it, where PPO's first updates wreck it. A start from another robot samples
     # at 0.6 of its source's std: the source's own makes a bigger robot fall.
-    "finetune": {
-        **_PAPER,
-        "p_start": 1.0,
-        "init_target": True,
-        "own_robot_kl": 0.01,
-        "new_robot_std_scale": 0.6,
-    },
+    "finetune": _FINETUNE,
+    # Every source shapes the target: it starts as the source that scores best on the target
+    # (not the nearest in size), and PPO's loss gains a distillation term toward the sources'
+    # actions, weighted by their scores, that fades to 0 over the first half (kickstarting).
+    "multi": {**_FINETUNE, "start_rule": "evaluation", "kickstart": 1.0},
 }
 #: Names of ``TransferConfig.preset``.
-TransferPreset = Literal["finetune", "paper"]
+TransferPreset = Literal["finetune", "paper", "multi"]
 DEFAULT_TRANSFER_PRESET: TransferPreset = "finetune"
 
 
@@ -63,8 +71,9 @@ class TransferConfig:
     (``turret zoo``). Any number >= 1, of any robots."""
     preset: TransferPreset = DEFAULT_TRANSFER_PRESET
     """Transfer preset: finetune (the default, the transfer study's best: the target starts as the
-    source nearest in size and trains, no mixing) or paper (the paper's formula exactly);
-    explicit options override it (docs/transfer.md).
+    source nearest in size and trains, no mixing), paper (the paper's formula exactly) or multi
+    (starts as the source best on the target, distils toward every source's actions while
+    their weight fades); explicit options override it (docs/transfer.md).
 
     finetune trains with the KL-adaptive rate where that source is of the target's own robot, and at
     0.6 of its std where it is another robot's."""
@@ -108,6 +117,23 @@ class TransferConfig:
     """KL target of PPO's adaptive learning rate when the target starts as a policy of its own robot (the start's env id and env kwargs are the target's: self-transfer, or training a policy further); PPO's annealed rate wrecks such a start in its first updates, while on a new robot it fine-tunes faster than the adaptive rate (docs/transfer_study.md). 0: PPO's rate on the own robot too. --ppo.adaptive-kl wins where given (default: from preset)."""
     new_robot_std_scale: float | None = None
     """Multiply the action std of the target's start (init_target, --init-from) by this when the start is a policy of another robot: the std tuned on the source's robot makes the new robot fall in the first rollouts (Centipede-6 -> 8: jumpstart 2096.7 at x0.6 against 1311.3 at the source's std, docs/transfer_study.md). 1: the source's std; a start on its own robot always keeps it; an --init-std-scale other than 1 wins (default: from preset; finetune 0.6, paper 1)."""
+    start_rule: Literal["nearest", "evaluation"] | None = None
+    """Which source init_target starts the target as: ``nearest`` in number of actions, or
+    ``evaluation``: the best mean-action return on the target over ``rank_episodes`` episodes
+    (CAT's rule; default: from preset)."""
+    rank_episodes: int = 8
+    """``evaluation``: whole episodes per source on the target (the same for every source)."""
+    kickstart: float | None = None
+    """Weight beta of the distillation loss beta * sum_i omega_i KL(pi_i || pi) toward the
+    sources' actions on the target's states (kickstarting, Schmitt et al. 2018); omega_i from
+    the sources' returns on the target (``perf_temperature``). 0: off (default: from preset)."""
+    kickstart_omega: Literal["performance", "value"] = "performance"
+    """omega of the distillation: ``performance``, one weight per source from its return on the
+    target; ``value``, per state, those weights moved toward the source whose value head
+    expects most of the state (``turret.transfer.weights.value_weights``)."""
+    kickstart_fraction: float | None = None
+    """Fraction of training over which the distillation weight falls linearly to 0; then the
+    sources are no longer run (default: from preset)."""
     perf_episodes: int = 1
     """``performance`` weighting: episodes per source per update."""
     perf_max_steps: int = 200
@@ -164,7 +190,32 @@ class TransferConfig:
             raise ConfigError(f"p_ramp_fraction must be in [0, 1], got {self.p_ramp_fraction}")
         if self.eps <= 0 or self.perf_episodes < 1 or self.perf_max_steps < 1:
             raise ConfigError("eps, perf_episodes and perf_max_steps must be positive")
+        self._check_start_and_kickstart()
         self._check_mixing_options_act()
+
+    def _check_start_and_kickstart(self) -> None:
+        if self.start_rule not in ("nearest", "evaluation"):
+            raise ConfigError(
+                f"start_rule must be 'nearest' or 'evaluation', got {self.start_rule!r}"
+            )
+        if self.rank_episodes < 1:
+            raise ConfigError(f"rank_episodes must be positive, got {self.rank_episodes}")
+        if not self.kickstart >= 0:
+            raise ConfigError(f"kickstart must be >= 0 (0: off), got {self.kickstart}")
+        if self.kickstart_omega not in ("performance", "value"):
+            raise ConfigError(
+                f"kickstart_omega must be 'performance' or 'value', got {self.kickstart_omega!r}"
+            )
+        if not 0.0 < self.kickstart_fraction <= 1.0:
+            raise ConfigError(
+                f"kickstart_fraction must be in (0, 1], got {self.kickstart_fraction}"
+            )
+        if self.kickstart and self.p_start < 1.0:
+            raise ConfigError(
+                f"--kickstart {self.kickstart} distils toward the sources beside a target that "
+                f"acts alone, but p starts at {self.p_start} (lateral mixing); use one of the "
+                "two: --p-start 1 with --kickstart, or --kickstart 0 with the mixing"
+            )
 
     def _check_mixing_options_act(self) -> None:
         """Options of the lateral mixing do nothing at p = 1 from the start (``finetune``):
@@ -207,7 +258,9 @@ class TransferConfig:
         has_start = bool(run.init_from or (self.init_target and self.sources))
         if not (has_start and (sets_rate or sets_scale)):
             return run  # nothing to set: the sources' checkpoints are not read
-        start = own_robot_start(self.sources, self.init_target, run)
+        start = own_robot_start(
+            self.sources, self.init_target, run, self.start_rule, self.rank_episodes
+        )
         if start is not None and sets_rate:
             if ppo.lr_warmup:
                 raise ConfigError(

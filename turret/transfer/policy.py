@@ -49,13 +49,16 @@ from turret.nn.structured import TurretPolicy
 from turret.transfer.config import TransferConfig
 from turret.transfer.weights import (
     adapt,
+    distillation_loss,
     embedding_sq_distances,
     entropy,
+    kickstart_weight,
     lateral_mix,
     learned_p,
     p_schedule,
     performance_weights,
     transfer_weights,
+    value_weights,
 )
 
 log = logging.getLogger(__name__)
@@ -116,6 +119,11 @@ class TransferPolicy(nn.Module):
         self.actor_adapters = eyes() if cfg.adapters else None
         self.critic_adapters = eyes() if cfg.adapters else None
         self.p_logits = nn.Parameter(torch.tensor([-0.1, 0.01])) if cfg.learn_p else None
+        if cfg.kickstart:  # the distillation's weight and its per-source prior (saved)
+            self.register_buffer("kick_beta", torch.tensor(float(cfg.kickstart)))
+            self.register_buffer("kick_prior", torch.full((S,), 1.0 / S))
+            self._kick_cache: tuple[Tensor, Tensor] | None = None
+            self._distill_sum, self._distill_count = 0.0, 0
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """``nn.Module.load_state_dict``, noting sources whose saved weights differ.
@@ -166,6 +174,9 @@ class TransferPolicy(nn.Module):
     def set_training_progress(self, fraction: float) -> None:
         """PPO hook, called before each update with the fraction of training done."""
         self.p.fill_(p_schedule(fraction, 1.0, self.cfg.p_start, self.cfg.p_ramp_fraction))
+        if self.cfg.kickstart:
+            c = self.cfg
+            self.kick_beta.fill_(kickstart_weight(fraction, c.kickstart, c.kickstart_fraction))
         if self.cfg.weighting == "performance" and not self.independent:
             self._measure_source_performance()
 
@@ -186,6 +197,11 @@ class TransferPolicy(nn.Module):
             value = float(self._omega_sum[i] / n) if self._omega_count else float("nan")
             row[f"transfer/omega_{i}_{name}"] = value
         row["transfer/omega_entropy"] = self._entropy_sum / n if self._omega_count else float("nan")
+        if self.cfg.kickstart:
+            row["transfer/kickstart_beta"] = float(self.kick_beta)
+            m = max(self._distill_count, 1)
+            row["losses/distillation"] = self._distill_sum / m if self._distill_count else 0.0
+            self._distill_sum, self._distill_count = 0.0, 0
         self._omega_sum.zero_()
         self._entropy_sum, self._omega_count = 0.0, 0
         return row
@@ -220,9 +236,11 @@ class TransferPolicy(nn.Module):
         return torch.stack(embs), stack(actor_z), stack(critic_z)
 
     def rollout_aux(self, obs: Tensor) -> Tensor | None:
-        """PPO hook: the sources' outputs for a rollout batch, flat ``[B, K]`` (None at p=1)."""
+        """PPO hook: the sources' outputs for a rollout batch, flat ``[B, K]``: their lateral
+        inputs while p < 1, their action means and values while the distillation is on,
+        else None."""
         if self.independent:
-            return None
+            return self._kick_aux(obs) if self.kicking else None
         embs, actor_z, critic_z = self.source_outputs(obs)
         parts = [embs, *actor_z, *critic_z]  # each [S, B, w]
         return torch.cat([t.transpose(0, 1).reshape(obs.shape[0], -1) for t in parts], dim=1)
@@ -262,7 +280,9 @@ class TransferPolicy(nn.Module):
     def omega(
         self, obs: Tensor, temperature: float | None = None, distance: str | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Omega of raw observations whatever ``p`` is, and the distances it comes from.
+        """Omega of raw observations whatever ``p`` is, and the embedding distances; with
+        ``kickstart`` (and neither override) the distillation's omega, from the sources'
+        returns (and, with ``kickstart_omega="value"``, their values of each state).
 
         Args:
             obs: ``[B, N, F]`` raw observations of the target robot.
@@ -277,6 +297,8 @@ class TransferPolicy(nn.Module):
         embs, _, _ = self.source_outputs(obs, critic=False)
         s_emb = self.target.actor.embed(self.target.normalize(obs), self.graph)
         sq_dist = embedding_sq_distances(s_emb, embs).transpose(0, 1)
+        if self.cfg.kickstart and temperature is None and distance is None:
+            return self.kickstart_omega(self.source_actions(obs)[1]), sq_dist
         return self._omega(s_emb, embs, temperature, distance), sq_dist
 
     def mixed_outputs(
@@ -346,12 +368,74 @@ class TransferPolicy(nn.Module):
         self, obs: Tensor, actions: Tensor, aux: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
         """``(log_prob, entropy, value)`` ``[B]`` each; ``aux`` from ``rollout_aux``."""
+        if self.independent and self.kicking:  # keep the means for auxiliary_loss
+            log_prob, ent, value, mean = self.target.evaluate_actions_and_mean(obs, actions)
+            self._kick_cache = (obs, mean)
+            return log_prob, ent, value
         if self.independent:
             return self.target.evaluate_actions(obs, actions)
         mean, value, _ = self.mixed_outputs(obs, aux)
         log_std = self.target.log_std
         log_prob, ent = gaussian_log_prob_entropy(mean, log_std, actions)
         return log_prob, ent, value
+
+    # ------------------------------------------------------------------ kickstarting
+    @property
+    def kicking(self) -> bool:
+        """True while the distillation toward the sources is on (``TransferConfig.kickstart``)."""
+        return bool(self.cfg.kickstart) and float(self.kick_beta) > 0.0
+
+    def set_source_returns(self, returns: list[float]) -> None:
+        """The distillation's per-source weights from the sources' returns on the target
+        (``performance_weights`` at ``perf_temperature``)."""
+        r = torch.tensor(returns, dtype=torch.float32)
+        self.kick_prior.copy_(performance_weights(r, self.cfg.perf_temperature))
+
+    @torch.no_grad()
+    def source_actions(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Every source's action means ``[S, B, A]`` and values ``[S, B]`` on the target's
+        graph (each through its own normaliser), for ``obs [B, N, F]``."""
+        means, values = [], []
+        for src in self.sources:
+            x = src.normalize(obs)
+            a = src.actor.run(x, self.graph)
+            s_val = a.s_emb if src.shared_representation else src.critic.embed(x, self.graph)
+            means.append(a.out)
+            values.append(src.critic.head(s_val).squeeze(-1))
+        return torch.stack(means), torch.stack(values)
+
+    def kickstart_omega(self, source_values: Tensor) -> Tensor:
+        """The distillation's ``omega [B, S]`` for the sources' values ``[S, B]``."""
+        if self.cfg.kickstart_omega == "value":
+            return value_weights(self.kick_prior, source_values, self.cfg.perf_temperature)
+        return self.kick_prior.expand(source_values.shape[1], -1)
+
+    def _kick_aux(self, obs: Tensor) -> Tensor:
+        """``rollout_aux`` while distilling: ``[B, S * A + S]`` (the means, then the values);
+        the rollout's omega goes to ``training_metrics``."""
+        means, values = self.source_actions(obs)
+        omega = self.kickstart_omega(values)
+        self._omega_sum += omega.sum(0).double().cpu()
+        self._entropy_sum += float(entropy(omega).sum())
+        self._omega_count += omega.shape[0]
+        B = obs.shape[0]
+        return torch.cat([means.transpose(0, 1).reshape(B, -1), values.transpose(0, 1)], dim=1)
+
+    def auxiliary_loss(self, obs: Tensor, aux: Tensor | None = None) -> Tensor | None:
+        """PPO hook: ``beta * distillation_loss`` toward the sources on a minibatch (None
+        when the distillation is off). Reuses the action means ``evaluate_actions`` just
+        computed for ``obs``."""
+        if not self.kicking or aux is None:
+            return None
+        cache, self._kick_cache = self._kick_cache, None
+        mean = cache[1] if cache is not None and cache[0] is obs else self.target.action_mean(obs)
+        S, (B, A) = len(self.sources), mean.shape
+        means = aux[:, : S * A].reshape(B, S, A).transpose(0, 1)
+        omega = self.kickstart_omega(aux[:, S * A :].transpose(0, 1))
+        loss = distillation_loss(mean, self.target.log_std, means, omega)
+        self._distill_sum += float(loss.detach())
+        self._distill_count += 1
+        return self.kick_beta * loss
 
     # ------------------------------------------------------------------ w/o distance
     @torch.no_grad()

@@ -10,7 +10,7 @@ from turret.errors import CheckpointError, ConfigError
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
-from turret.transfer.start import nearest_source
+from turret.transfer.start import best_source, nearest_source, source_returns
 
 log = logging.getLogger(__name__)
 
@@ -66,29 +66,47 @@ def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> N
 
 
 def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPolicy:
-    """Factory of ``turret-transfer``: the target network plus its loaded, checked sources."""
+    """Factory of ``turret-transfer``: the target network plus its loaded, checked sources,
+    started as ``cfg.start_rule``'s source with ``init_target``."""
     target = make_turret_policy(env_info, cfg.target)
     sources, names = [], []
     for src in cfg.sources:
         policy, meta = load_source(src)
         check_compatible(target, policy, src)
-        global_mix = cfg.mix_output and not target.actor.per_joint
-        if global_mix and policy.log_std.numel() != target.log_std.numel():
-            raise ConfigError(
-                f"--mix-output with the global decoder needs sources with the target's "
-                f"{target.log_std.numel()} actions; {src!r} has {policy.log_std.numel()}. "
-                "Use --model.action-decoder per_joint (target and sources) to mix per joint."
-            )
+        global_head = (
+            not target.actor.per_joint and policy.log_std.numel() != target.log_std.numel()
+        )
+        for flag, on in (("--mix-output", cfg.mix_output), ("--kickstart", cfg.kickstart)):
+            if on and global_head:
+                raise ConfigError(
+                    f"{flag} with the global decoder needs sources with the target's "
+                    f"{target.log_std.numel()} actions; {src!r} has {policy.log_std.numel()}. "
+                    "Use --model.action-decoder per_joint (target and sources) to mix per joint."
+                )
         sources.append(policy)
         names.append(meta["env"]["env_id"])
     policy = TransferPolicy(target, sources, names, cfg, env_info.env_id, env_info.env_kwargs)
+    returns, scores = None, {}
+    if cfg.kickstart or (cfg.init_target and cfg.start_rule == "evaluation"):
+        returns = source_returns(
+            cfg.sources, env_info.env_id, env_info.env_kwargs, cfg.rank_episodes
+        )
+        scores = {"source_returns": dict(zip(cfg.sources, returns, strict=True))}
+        log.info("the sources' returns on %s: %s", env_info.env_id, scores["source_returns"])
+    if cfg.kickstart:
+        policy.set_source_returns(list(returns))
     if cfg.init_target:
-        i = nearest_source([s.log_std.numel() for s in sources], target.log_std.numel())
+        if cfg.start_rule == "evaluation":
+            i = best_source(list(returns))
+        else:
+            i = nearest_source([s.log_std.numel() for s in sources], target.log_std.numel())
         resolved = source_record(cfg.sources[i])
         policy.init_report = {
             "source": cfg.sources[i],
             "source_entry": resolved["entry"],
             "source_tensors_sha256": resolved["tensors_sha256"],
+            **({"start_rule": cfg.start_rule} if cfg.start_rule != "nearest" else {}),
+            **scores,
             **target.initialise_from(sources[i]),
         }
         log.info(

@@ -1,33 +1,112 @@
-"""Which trained policy a transfer's target starts as, read from checkpoint metadata.
+"""Which trained policy a transfer's target starts as.
 
-``TransferConfig.init_target`` starts the target as the source nearest in size, and the
-``finetune`` preset's PPO rate and start std depend on whether that start is a policy of
-the target's own robot (``TransferConfig.own_robot_kl``, ``new_robot_std_scale``); that is
-found here, before any network is built.
+``TransferConfig.init_target`` starts the target as one of its sources, chosen by
+``TransferConfig.start_rule``: ``nearest`` (the robot nearest in number of actions, read from
+checkpoint metadata) or ``evaluation`` (each source's zero-shot return on the target, the
+best; CAT's rule, You et al. 2022). The ``finetune`` preset's PPO rate and start std depend
+on whether that start is a policy of the target's own robot (``TransferConfig.own_robot_kl``,
+``new_robot_std_scale``); that is found here, before the run's network is built.
 """
 
 from __future__ import annotations
+
+import functools
+import json
+
+import numpy as np
+import torch
 
 from turret.algos.loading import source_meta
 from turret.envs.registry import resolve
 from turret.persist.config import RunConfig
 
+#: Env seed of the first episode of ``source_returns`` (the same episodes for every source).
+RANK_SEED = 2_000_003
+
 
 def nearest_source(action_dims: list[int], action_dim: int) -> int:
     """Index of the source whose robot's number of actions (``action_dims``) is nearest
-    ``action_dim`` (the first on a tie): the one ``TransferConfig.init_target`` starts the
-    target from."""
+    ``action_dim`` (the first on a tie): the ``nearest`` rule's start."""
     gaps = [abs(n - action_dim) for n in action_dims]
     return gaps.index(min(gaps))
 
 
-def own_robot_start(sources: tuple[str, ...], init_target: bool, run: RunConfig) -> str | None:
+def best_source(returns: list[float]) -> int:
+    """Index of the highest return (the first on a tie): the ``evaluation`` rule's start."""
+    return max(range(len(returns)), key=lambda i: (returns[i], -i))
+
+
+def source_returns(
+    sources: tuple[str, ...], env_id: str, env_kwargs: dict, episodes: int
+) -> tuple[float, ...]:
+    """Each source's zero-shot return on the target robot: its mean actions over
+    ``episodes`` whole episodes, the same episodes (env seeds from ``RANK_SEED``) for every
+    source. Deterministic and free of side effects on the RNGs (a run trains alike whether or
+    not it measured them), so a run and its resume choose alike; computed once per process.
+
+    Raises:
+        ConfigError: a source cannot act on the target (a global decoder, another robot).
+    """
+    key = json.dumps(env_kwargs, sort_keys=True)
+    return _source_returns(tuple(sources), env_id, key, episodes)
+
+
+@functools.lru_cache(maxsize=16)
+def _source_returns(
+    sources: tuple[str, ...], env_id: str, env_kwargs_json: str, episodes: int
+) -> tuple[float, ...]:
+    from turret.algos.evaluate import evaluate_episodes
+    from turret.envs.registry import make
+    from turret.transfer.sources import load_source
+
+    kwargs = json.loads(env_kwargs_json)
+    env = make(env_id, obs_mode="graph", **kwargs)
+    try:
+        morphology = env.unwrapped.morphology
+    finally:
+        env.close()
+    returns = []
+    numpy_state = np.random.get_state()
+    with torch.random.fork_rng(devices=[]):
+        for source in sources:
+            policy = load_source(source)[0].for_morphology(morphology)
+            result = evaluate_episodes(
+                policy, env_id, "graph", episodes, RANK_SEED, deterministic=True, env_kwargs=kwargs
+            )
+            returns.append(float(result["return"].mean()))
+    np.random.set_state(numpy_state)
+    return tuple(returns)
+
+
+def start_index(
+    sources: tuple[str, ...], rule: str, env_id: str, env_kwargs: dict, episodes: int
+) -> int:
+    """Index in ``sources`` of the one the target starts as under ``rule``."""
+    if rule == "evaluation":
+        return best_source(list(source_returns(sources, env_id, env_kwargs, episodes)))
+    from turret.envs.registry import make
+
+    env = make(env_id, **env_kwargs)
+    try:
+        action_dim = int(env.action_space.shape[0])
+    finally:
+        env.close()
+    return nearest_source([source_meta(s)["env"]["action_dim"] for s in sources], action_dim)
+
+
+def own_robot_start(
+    sources: tuple[str, ...],
+    init_target: bool,
+    run: RunConfig,
+    rule: str = "nearest",
+    episodes: int = 8,
+) -> str | None:
     """The policy the target of ``run`` starts as, if it was trained on the target's own
     robot (the same robot under ``resolve`` and the same env kwargs), else None.
 
-    The start is ``run.init_from``, else with ``init_target`` the nearest of ``sources``. Read from
-    the checkpoints' metadata: the target's number of actions is that of an own-robot
-    source, so the nearest source is found without building the robot.
+    The start is ``run.init_from``, else with ``init_target`` the source ``rule`` picks. With
+    ``nearest`` it is read from the checkpoints' metadata: the target's number of actions is
+    that of an own-robot source, so the nearest source is found without building the robot.
     """
     if run.init_from:
         starts = [run.init_from]
@@ -40,25 +119,26 @@ def own_robot_start(sources: tuple[str, ...], init_target: bool, run: RunConfig)
     own = [(resolve(e["env_id"]), e.get("env_kwargs", {})) == target for e in envs]
     if not any(own):
         return None
-    start = nearest_source([e["action_dim"] for e in envs], envs[own.index(True)]["action_dim"])
+    if rule == "evaluation" and not run.init_from:
+        start = start_index(tuple(starts), rule, run.env, run.env_kwargs_dict, episodes)
+    else:
+        dims = [e["action_dim"] for e in envs]
+        start = nearest_source(dims, envs[own.index(True)]["action_dim"])
     return starts[start] if own[start] else None
 
 
-def start_source(sources: tuple[str, ...], init_target: bool, run: RunConfig) -> str | None:
+def start_source(
+    sources: tuple[str, ...],
+    init_target: bool,
+    run: RunConfig,
+    rule: str = "nearest",
+    episodes: int = 8,
+) -> str | None:
     """The policy the target of ``run`` starts as: ``run.init_from``, else with
-    ``init_target`` the source nearest in number of actions (as ``make_transfer_policy``
-    picks it), else None (a fresh target). Read from checkpoint metadata and the target env.
-    """
+    ``init_target`` the source ``rule`` picks (as ``make_transfer_policy`` does), else None
+    (a fresh target)."""
     if run.init_from:
         return run.init_from
     if not (init_target and sources):
         return None
-    from turret.envs.registry import make
-
-    env = make(run.env, **run.env_kwargs_dict)
-    try:
-        action_dim = int(env.action_space.shape[0])
-    finally:
-        env.close()
-    dims = [source_meta(s)["env"]["action_dim"] for s in sources]
-    return sources[nearest_source(dims, action_dim)]
+    return sources[start_index(tuple(sources), rule, run.env, run.env_kwargs_dict, episodes)]

@@ -173,3 +173,48 @@ def entropy(omega: Tensor) -> Tensor:
 
 def max_entropy(num_sources: int) -> float:
     return math.log(num_sources)
+
+
+def kickstart_weight(fraction: float, beta: float, kickstart_fraction: float) -> float:
+    """The distillation weight after ``fraction`` of training: ``beta`` falling linearly to 0
+    at ``kickstart_fraction`` (kickstarting's annealed teacher weight)."""
+    return beta * max(0.0, 1.0 - fraction / kickstart_fraction)
+
+
+def value_weights(prior: Tensor, source_values: Tensor, temperature: float = 1.0) -> Tensor:
+    """Per-state source weights: ``softmax_i(log prior_i + z_i(s) / temperature)``, with
+    ``z_i(s)`` source ``i``'s value of the state standardised over the sources (so that the
+    value scale does not matter): the source that expects most of a state gains weight there.
+
+    Args:
+        prior: ``[S]`` state-independent weights (``performance_weights``), summing to 1.
+        source_values: ``[S, B]`` each source's value estimate of the target's states.
+        temperature: Softmax temperature of the standardised values.
+
+    Returns:
+        ``omega [B, S]``, rows summing to 1; ``prior`` where every source values a state alike.
+    """
+    v = source_values.transpose(0, 1)
+    std = v.std(1, unbiased=False, keepdim=True)
+    z = torch.where(std > 0, (v - v.mean(1, keepdim=True)) / std.clamp_min(1e-12), 0.0)
+    return torch.softmax(prior.clamp_min(1e-12).log() + z / temperature, dim=1)
+
+
+def distillation_loss(mean: Tensor, log_std: Tensor, source_means: Tensor, omega: Tensor) -> Tensor:
+    """Kickstarting's loss toward the sources: ``mean_b sum_i omega_bi KL(pi_i || pi)``, where
+    ``pi_i = N(mu_i, sigma)`` is source ``i``'s action mean at the target's std (detached), so
+    ``KL = sum_a (mu_a - mu_ia)^2 / (2 sigma_a^2)``. Its minimum over ``mu`` is the
+    omega-weighted mean of the sources' means.
+
+    Args:
+        mean: ``[B, A]`` the target's action means (with gradient).
+        log_std: ``[A]`` the target's log-std (no gradient flows through it).
+        source_means: ``[S, B, A]`` the sources' action means on the same states.
+        omega: ``[B, S]`` source weights, rows summing to 1.
+
+    Returns:
+        A scalar.
+    """
+    inv_var = torch.exp(-2.0 * log_std.detach())
+    kl = 0.5 * ((mean.unsqueeze(0) - source_means).pow(2) * inv_var).sum(-1)  # [S, B]
+    return (omega.transpose(0, 1) * kl).sum(0).mean()
