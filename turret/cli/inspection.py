@@ -94,9 +94,12 @@ def robots_command(cfg: RobotsConfig) -> None:
     from turret.envs.morphology import describe
 
     if cfg.name is None:
-        for name, text in turret.list_robots():
-            print(f"{name:<14} {text}")
-        print("any MJCF     turret.make('path/to/robot.xml'): motor-actuated hinges, one root body")
+        from turret.envs.registry import VARIANT_GRAMMAR
+
+        for name, text in turret.list_robots(variants=True):
+            print(f"{name:<22} {text}")
+        print(f"{'body variants':<22} {VARIANT_GRAMMAR}")
+        print(f"{'any MJCF':<22} turret.make('robot.xml'): motor-actuated hinges, one root body")
         return
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

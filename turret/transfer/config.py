@@ -139,7 +139,8 @@ class TransferConfig:
     perf_max_steps: int = 200
     """``performance`` weighting: step cap of each of those episodes."""
     perf_temperature: float = 1.0
-    """``performance`` weighting: softmax temperature over standardised mean returns."""
+    """``performance`` weighting and the distillation's omega: softmax temperature over the
+    sources' standardised mean returns (and, with ``kickstart_omega="value"``, values)."""
     target: StructuredConfig = dataclasses.field(default_factory=StructuredConfig)
     """The target's structured network (``propagation="mean"``: "w/o attention")."""
 

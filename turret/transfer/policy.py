@@ -28,6 +28,15 @@ gradients while p is small), ``adapters`` (learned ``U_i^j``, identity at the st
 each source's hidden pre-activations) and ``learn_p`` (CAT/MIKT's learned independence,
 floored by the schedule); see ``turret.transfer.weights``.
 
+Kickstarting (``kickstart > 0``, the ``multi`` preset; Schmitt et al. 2018), beside a target
+that acts alone (p = 1): PPO's loss gains ``beta * sum_i omega_i KL(pi_i || pi)`` toward the
+sources' action means on the rollout's states, ``beta`` falling linearly to 0 over the first
+``kickstart_fraction`` of training; ``omega`` is a softmax over the sources' standardised
+returns on the target (measured once, before training), or per state that prior moved toward
+the source whose value head expects most (``kickstart_omega="value"``). The sources' means
+and values are computed once per rollout (``rollout_aux``) and the loss reuses the target
+means of ``evaluate_actions``.
+
 Ablations: ``weighting="performance"`` (paper's *w/o distance*) replaces omega with a
 state-independent softmax over each source's mean return on the target (measured by
 rolling out the target with only that source's lateral input, as CAT does);
