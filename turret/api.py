@@ -20,6 +20,7 @@ its trained policy. This module sits above ``experiments`` and below ``cli``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 from pathlib import Path
@@ -51,6 +52,8 @@ class Agent:
         self.meta, self.env_id, self.env_kwargs = meta, env_id, dict(env_kwargs)
         probe = make_env(env_id, self.obs_mode, self.env_kwargs)
         try:
+            if self.obs_mode == "graph":
+                _check_feature_set(meta, probe.unwrapped.morphology)
             if env_id != meta["env"]["env_id"] and hasattr(policy, "for_morphology"):
                 policy = policy.for_morphology(probe.unwrapped.morphology)  # zero-shot
             self.obs_shape = tuple(probe.observation_space.shape)
@@ -149,8 +152,8 @@ def load(
         name_or_run_dir: A zoo name (``turret zoo``), a run directory or a checkpoint.
         env: Act on this robot instead of the one it was trained on (graph methods rebind
             their weights to its graph, as ``turret eval --env`` does).
-        env_kwargs: Env constructor arguments (default: those of training, unless ``env``
-            names another robot).
+        env_kwargs: Env constructor arguments (default: those of training; for another
+            robot ``env``, none but the node feature set the policy was trained with).
         device: Where the network runs (``"cpu"``, ``"cuda"``).
 
     Raises:
@@ -163,9 +166,30 @@ def load(
     policy, meta = load_policy(path if path.exists() else resolve_source(str(name_or_run_dir)))
     trained = meta["env"]["env_id"]
     env_id = env or trained
-    if env_kwargs is None:
-        env_kwargs = meta["env"].get("env_kwargs", {}) if env_id == trained else {}
+    if env_kwargs is None and env_id == trained:
+        env_kwargs = meta["env"].get("env_kwargs", {})
+    elif env_kwargs is None:
+        # another robot, made as turret.make makes it, but with the policy's feature set
+        features = _trained_features(meta)
+        env_kwargs = {} if features == "base" else {"features": features}
     return Agent(policy.to(device), meta, env_id, env_kwargs)
+
+
+def _trained_features(meta: dict[str, Any]) -> str:
+    """The node feature set a policy was trained with (the base set before sets existed)."""
+    return (meta["env"].get("morphology") or {}).get("features", "base")
+
+
+def _check_feature_set(meta: dict[str, Any], morphology: Any) -> None:
+    """A graph policy reads only the node feature set it was trained with."""
+    trained = _trained_features(meta)
+    if morphology.features != trained:
+        flag = json.dumps({"features": trained})
+        raise ConfigError(
+            f"this policy was trained on node feature set {trained!r}; the env "
+            f"{morphology.name!r} gives {morphology.features!r}: pass env_kwargs="
+            f"{{'features': {trained!r}}} (turret eval --env-kwargs '{flag}')"
+        )
 
 
 @dataclasses.dataclass(frozen=True)

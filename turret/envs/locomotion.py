@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from turret.envs.features import BASE
 from turret.envs.morphology import CFRC_CLIP, Morphology, NodeFeatures, extract_morphology
 from turret.errors import ConfigError, MJCFNotFoundError, UnsupportedModelError
 
@@ -68,6 +69,10 @@ class LocomotionEnv(gym.Env):
         name: Robot name, used in the morphology and in error messages.
         obs_mode: ``"graph"`` gives float32 ``[N, F]`` node features; ``"flat"`` gives
             ``qpos[2:], qvel, clip(cfrc_ext[1:], -1, 1)`` (float64).
+        features: Node feature set of the graph observation (``turret.envs.features``):
+            ``"base"`` (``F = 33``) or ``"descriptors"`` (``F = 47``, the base slots plus
+            static hardware descriptors). Recorded in the morphology; the flat
+            observation does not depend on it.
         frame_skip: MuJoCo steps per env step.
         forward_reward_weight: Weight of the forward x-velocity.
         healthy_reward: Alive bonus per step while healthy.
@@ -93,6 +98,7 @@ class LocomotionEnv(gym.Env):
         name: str = "robot",
         *,
         obs_mode: str = "graph",
+        features: str = BASE,
         frame_skip: int = 5,
         forward_reward_weight: float = 1.0,
         healthy_reward: float = 1.0,
@@ -116,7 +122,7 @@ class LocomotionEnv(gym.Env):
             )
         self.model = model
         self.data = mujoco.MjData(model)
-        self.morphology: Morphology = extract_morphology(model, name)
+        self.morphology: Morphology = extract_morphology(model, name, features)
         self.obs_mode = obs_mode
         self.frame_skip = frame_skip
         self.forward_reward_weight = forward_reward_weight

@@ -7,10 +7,12 @@ to the nearest actuated joint above it (or to the root). When one body carries s
 actuated hinges (a Centipede torso's yaw and pitch, a Humanoid's hip), they form a chain
 in joint order, which is the order in which MuJoCo composes them. The result is a tree.
 
-Every node carries a feature vector of one width ``FEATURE_DIM`` for every robot, with the
-same physical meaning in the same slot (see ``FEATURE_SLOTS``), so a network trained on one
-robot reads any other robot's nodes. Features are gathered with fancy indexing from
-``MjData`` arrays; there is no per-node Python loop per step.
+Every node carries a feature vector of one width for every robot, with the same physical
+meaning in the same slot, so a network trained on one robot reads any other robot's nodes.
+The slot table is that of the robot's feature set (``turret.envs.features``): the base set
+``FEATURE_SLOTS`` (``F = FEATURE_DIM = 33``) by default, or the descriptor set, which adds
+static hardware descriptors. Features are gathered with fancy indexing from ``MjData``
+arrays; there is no per-node Python loop per step.
 """
 
 from __future__ import annotations
@@ -20,26 +22,20 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from turret.envs.features import (
+    BASE,
+    DESCRIPTORS,
+    FEATURE_SLOTS,
+    feature_dim,
+    feature_slots,
+    stored_feature_set,
+    write_descriptors,
+)
+
+# The base set's width, re-exported: importers found it here before feature sets existed.
+from turret.envs.features import FEATURE_DIM as FEATURE_DIM
 from turret.errors import UnsupportedModelError
 
-#: Slot layout of a node feature vector: name -> slice. Root fields are zero on joint
-#: nodes and joint fields are zero on the root, so no slot ever changes meaning.
-FEATURE_SLOTS: dict[str, slice] = {
-    "is_root": slice(0, 1),
-    "is_joint": slice(1, 2),
-    "root_height": slice(2, 3),  # data.xpos[root, 2]
-    "root_quat": slice(3, 7),  # data.xquat[root] (w, x, y, z)
-    "root_linvel": slice(7, 10),  # data.cvel[root, 3:]: world-frame, at the subtree CoM
-    "root_angvel": slice(10, 13),  # data.cvel[root, :3]: world frame
-    "root_cfrc_ext": slice(13, 19),  # clip(data.cfrc_ext[root], -1, 1)
-    "joint_pos": slice(19, 20),  # data.qpos of the hinge
-    "joint_vel": slice(20, 21),  # data.qvel of the hinge
-    "joint_cfrc_ext": slice(21, 27),  # clip(data.cfrc_ext[body of the joint], -1, 1)
-    "joint_range": slice(27, 29),  # static: (low, high) in radians, (0, 0) if unlimited
-    "joint_gear": slice(29, 30),  # static: actuator gear / 100
-    "joint_axis": slice(30, 33),  # data.xaxis of the hinge (world frame)
-}
-FEATURE_DIM = 33
 CFRC_CLIP = 1.0
 GEAR_SCALE = 100.0
 
@@ -57,7 +53,8 @@ class Morphology:
         root_body: MuJoCo body id of the root body.
         joint_ids: ``[N - 1]`` MuJoCo joint id of each joint node.
         joint_bodies: ``[N - 1]`` MuJoCo body id carrying each joint node's hinge.
-        feature_dim: Width ``F`` of every node feature vector.
+        features: Name of the node feature set (``turret.envs.features.FEATURE_SETS``);
+            ``feature_dim`` is its width ``F``.
     """
 
     name: str
@@ -68,7 +65,12 @@ class Morphology:
     root_body: int
     joint_ids: np.ndarray
     joint_bodies: np.ndarray
-    feature_dim: int = FEATURE_DIM
+    features: str = BASE
+
+    @property
+    def feature_dim(self) -> int:
+        """Width ``F`` of every node feature vector (that of ``features``)."""
+        return feature_dim(self.features)
 
     @property
     def num_nodes(self) -> int:
@@ -118,18 +120,21 @@ class Morphology:
             "root_body": int(self.root_body),
             "joint_ids": self.joint_ids.tolist(),
             "joint_bodies": self.joint_bodies.tolist(),
+            "features": self.features,
             "feature_dim": self.feature_dim,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> Morphology:
-        """Inverse of ``to_dict``: a checkpoint rebuilds its network's graph without the env."""
+        """Inverse of ``to_dict``: a checkpoint rebuilds its network's graph without the env.
+
+        A dict without ``"features"`` (saved before feature sets existed) is the base set.
+
+        Raises:
+            CheckpointError: an unknown feature set, or a width that is not the set's.
+        """
         n = len(d["node_names"])
-        if d.get("feature_dim", FEATURE_DIM) != FEATURE_DIM:
-            raise ValueError(
-                f"the morphology has feature width {d['feature_dim']}, this turret version "
-                f"uses {FEATURE_DIM}; it was saved by an incompatible version."
-            )
+        features = stored_feature_set(d)
         return cls(
             name=d["name"],
             node_names=tuple(d["node_names"]),
@@ -139,6 +144,7 @@ class Morphology:
             root_body=int(d.get("root_body", -1)),
             joint_ids=np.asarray(d.get("joint_ids", [-1] * (n - 1)), dtype=np.int64),
             joint_bodies=np.asarray(d.get("joint_bodies", [-1] * (n - 1)), dtype=np.int64),
+            features=features,
         )
 
 
@@ -219,13 +225,17 @@ def _check_actuators(model: mujoco.MjModel) -> np.ndarray:
     return joints
 
 
-def extract_morphology(model: mujoco.MjModel, name: str = "robot") -> Morphology:
-    """Builds the morphology graph of a compiled model.
+def extract_morphology(
+    model: mujoco.MjModel, name: str = "robot", features: str = BASE
+) -> Morphology:
+    """Builds the morphology graph of a compiled model, with node feature set ``features``.
 
     Raises:
+        ConfigError: ``features`` names no feature set.
         UnsupportedModelError: the model has no actuators, an actuator is not a motor on
             its own hinge joint, or the actuated joints do not sit under one root body.
     """
+    feature_slots(features)  # an unknown name fails before any work
     joints = _check_actuators(model)
     bodies = model.jnt_bodyid[joints]
     root = _find_root_body(model, set(bodies.tolist()))
@@ -261,14 +271,17 @@ def extract_morphology(model: mujoco.MjModel, name: str = "robot") -> Morphology
         root_body=root,
         joint_ids=joints,
         joint_bodies=bodies.astype(np.int64),
+        features=features,
     )
 
 
 class NodeFeatures:
     """Computes the ``[N, F]`` node features of a morphology from ``MjData``.
 
-    Static slots (type one-hot, joint range, gear) are written once into a template; each
-    call copies the template and fills the dynamic slots with vectorised gathers.
+    Static slots (type one-hot, joint range, gear, and the descriptor set's hardware
+    descriptors) are written once into a template; each call copies the template and fills
+    the dynamic slots with vectorised gathers. Every set keeps the base slots in the base
+    columns, so the per-step work is the same for every set.
     """
 
     def __init__(self, model: mujoco.MjModel, morphology: Morphology):
@@ -286,6 +299,8 @@ class NodeFeatures:
         limited = model.jnt_limited[m.joint_ids].astype(bool)
         t[1:, s["joint_range"]] = model.jnt_range[m.joint_ids] * limited[:, None]
         t[1:, s["joint_gear"]] = model.actuator_gear[:, :1] / GEAR_SCALE
+        if m.features == DESCRIPTORS:
+            write_descriptors(t, model, m)
         self._template = t
 
     def __call__(self, data: mujoco.MjData) -> np.ndarray:
@@ -311,7 +326,8 @@ def describe(morphology: Morphology, model: mujoco.MjModel) -> str:
     parent = {int(b): int(a) for a, b in m.edges}
     rows = [
         f"{m.name}: {m.num_nodes} nodes ({m.num_actuators} actuated hinges + root), "
-        f"{len(m.edges)} edges, node features F = {m.feature_dim}",
+        f"{len(m.edges)} edges, node features F = {m.feature_dim}"
+        + ("" if m.features == BASE else f" ({m.features!r} set)"),
         f"{'node':>4}  {'type':<5}  {'name':<24}  {'actuator':>8}  {'parent':>6}  {'gear':>6}  range (deg)",
     ]
     for i, (name, kind) in enumerate(zip(m.node_names, m.node_types, strict=True)):

@@ -263,6 +263,8 @@ def constructor_arguments(env_id: str) -> list[str]:
     from turret.envs.standard import STANDARD_ROBOTS
     from turret.envs.variants import PlanarEnv, QuadrupedEnv
 
+    # Every turret robot takes ``features`` (a Gymnasium robot's class does not name it).
+    extra = ["features"]
     try:
         gym_id, _ = resolve(env_id)
         name = gym_id.removeprefix(f"{NAMESPACE}/").removesuffix("-v0")
@@ -273,6 +275,7 @@ def constructor_arguments(env_id: str) -> list[str]:
             cls = STANDARD_ROBOTS.get(name, LocomotionEnv)
     except UnknownEnvError:
         cls = gym.envs.registration.load_env_creator(gym.spec(env_id).entry_point)
+        extra = []
     skip = {"self", "model", "name", "obs_mode"}  # set by turret.make itself
     names: list[str] = []
     for klass in getattr(cls, "__mro__", (cls,)):
@@ -283,7 +286,7 @@ def constructor_arguments(env_id: str) -> list[str]:
         names += [p.name for p in params if p.kind in kinds and p.name not in {*skip, *names}]
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
             break
-    return names
+    return names + [e for e in extra if e not in names]
 
 
 def make(env_id: str, obs_mode: str = "graph", **kwargs) -> gym.Env:
@@ -293,8 +296,9 @@ def make(env_id: str, obs_mode: str = "graph", **kwargs) -> gym.Env:
     Args:
         env_id: Robot name, registered id or MJCF path (see the module docstring).
         obs_mode: ``"graph"`` (float32 ``[N, F]`` node features) or ``"flat"``.
-        **kwargs: Passed to the env constructor (reward weights, ``render_mode``, ...)
-            and to ``gymnasium.make`` (``max_episode_steps``, ...).
+        **kwargs: Passed to the env constructor (reward weights, ``render_mode``,
+            ``features="descriptors"`` for the node feature set with hardware descriptors,
+            ...) and to ``gymnasium.make`` (``max_episode_steps``, ...).
     """
     gym_id, extra = resolve(env_id)
     return gym.make(gym_id, obs_mode=obs_mode, **extra, **kwargs)

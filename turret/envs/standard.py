@@ -20,6 +20,7 @@ from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 
+from turret.envs.features import BASE
 from turret.envs.morphology import NodeFeatures, extract_morphology
 from turret.errors import ConfigError
 
@@ -51,14 +52,18 @@ def _graph_class(base: type[MujocoEnv]) -> type[MujocoEnv]:
     )
 
 
-def make_standard(name: str, obs_mode: str = "graph", **kwargs) -> MujocoEnv:
-    """Builds a Gymnasium v5 robot; ``kwargs`` go to Gymnasium's constructor unchanged."""
+def make_standard(name: str, obs_mode: str = "graph", features: str = BASE, **kwargs) -> MujocoEnv:
+    """Builds a Gymnasium v5 robot; ``kwargs`` go to Gymnasium's constructor unchanged.
+
+    Args:
+        features: Node feature set of the graph observation (``turret.envs.features``).
+    """
     if obs_mode not in ("graph", "flat"):
         raise ConfigError(f"obs_mode must be 'graph' or 'flat', got {obs_mode!r}.")
     base = STANDARD_ROBOTS[name]
     env = (_graph_class(base) if obs_mode == "graph" else base)(**kwargs)
     # MujocoEnv.__init__ neither resets nor observes, so the graph parts can follow it.
-    env.morphology = extract_morphology(env.model, name)
+    env.morphology = extract_morphology(env.model, name, features)
     env.obs_mode = obs_mode
     if obs_mode == "graph":
         env._features = NodeFeatures(env.model, env.morphology)

@@ -13,10 +13,11 @@ when there are several legs), so leg 0 is the rearmost. Each leg is a thigh (0.4
 (0.5) and a forward foot (0.2), each length times its scale factor, with the hinges
 ``thigh_k_joint`` (-150..0 deg), ``leg_k_joint`` (-150..0) and ``foot_k_joint`` (-45..45),
 all motors of one gear (100 by default). Legs that differ only in their hip's x offset
-have the same static node features (range, gear, axis); they are told apart by their
-state, which the offset makes differ: the moment arm of a foot's contact force enters its
-``cfrc_ext``, and the torso pitches over the legs differently. The torso starts with the
-feet 0.1 above the floor, as Walker2d's do.
+have the same static node features in the base set (range, gear, axis; the descriptor
+set's ``joint_anchor`` holds the offset); there they are told apart by their state, which
+the offset makes differ: the moment arm of a foot's contact force enters its ``cfrc_ext``,
+and the torso pitches over the legs differently. The torso starts with the feet 0.1 above
+the floor, as Walker2d's do.
 
 Reward (Walker2d/Hopper-v5): forward x-velocity of the torso + 1 (healthy)
 - 1e-3 sum(a^2). Termination: the torso height leaves ``(0.64 H, 1.6 H)`` for H the start

@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from turret.envs.features import feature_set_mismatch
 from turret.errors import CheckpointError
 
 
@@ -73,8 +74,8 @@ def initialise_from(target: nn.Module, source: Any, parts: str = "all") -> dict[
         ``{"copied": [keys], "fresh": [keys], "log_std": how it was set}``.
 
     Raises:
-        CheckpointError: the source is not a structured policy, or no weight fits (with
-            ``parts`` other than ``"std"``).
+        CheckpointError: the source is not a structured policy, reads another node feature
+            set, or no weight fits (with ``parts`` other than ``"std"``).
     """
     if parts not in INIT_PARTS:
         raise ValueError(f"parts must be one of {sorted(INIT_PARTS)}, got {parts!r}")
@@ -86,6 +87,11 @@ def initialise_from(target: nn.Module, source: Any, parts: str = "all") -> dict[
             f"--init-from needs a structured policy (`turret train --method turret` or a zoo "
             f"entry); got a {type(source).__name__}."
         )
+    # Another feature set's weights would fit everywhere but the input layer, and silently
+    # start that layer fresh: refuse instead.
+    problem = feature_set_mismatch(source.morphology, target.morphology)
+    if problem is not None:
+        raise CheckpointError(f"cannot initialise from this policy: {problem}.")
     src_state = source.state_dict()
     shared = source.shared_representation
     state = target.state_dict()

@@ -48,6 +48,7 @@ from turret.algos.mlp_policy import mlp
 from turret.algos.normalize import RunningNorm
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.algos.ppo_math import gaussian_log_prob_entropy
+from turret.envs.features import feature_set_mismatch
 from turret.envs.morphology import Morphology
 from turret.errors import CheckpointError, ConfigError
 from turret.nn.typed import gather_gru, gather_mlp, typed_gru, typed_mlp
@@ -250,8 +251,12 @@ class NerveNetPolicy(nn.Module):
         robot's joints of the same type (over all joints for a type it lacks).
 
         Raises:
-            ConfigError: the robot has node or edge types these weights lack.
+            ConfigError: the robot has node or edge types these weights lack, or another
+                node feature set.
         """
+        problem = feature_set_mismatch(self.morphology, morphology)
+        if problem is not None:
+            raise ConfigError(f"this NerveNet cannot act on {morphology.name!r}: {problem}")
         types = node_types(morphology)
         edges = edge_lists(morphology, types)
         missing = sorted({*types} - set(self.gru)) + sorted(set(edges) - set(self.messages))

@@ -34,6 +34,7 @@ from torch.distributions import Normal
 from turret.algos.normalize import RunningNorm
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
 from turret.algos.ppo_math import gaussian_log_prob_entropy
+from turret.envs.features import feature_set_mismatch
 from turret.envs.morphology import Morphology
 from turret.errors import ConfigError
 from turret.nn.config import PRESET_NAMES, PRESETS, StructuredConfig  # noqa: F401 (re-exported)
@@ -103,10 +104,15 @@ class TurretPolicy(nn.Module):
         per-joint ``action_decoder`` every weight transfers.
 
         Raises:
-            ConfigError: something would stay freshly initialised (the global decoder's
-                output layer for another number of actions): not this policy any more.
+            ConfigError: ``morphology`` has another node feature set, or something would
+                stay freshly initialised (the global decoder's output layer for another
+                number of actions): not this policy any more.
         """
         from turret.errors import ConfigError
+
+        problem = feature_set_mismatch(self.morphology, morphology)
+        if problem is not None:
+            raise ConfigError(f"this policy cannot act on {morphology.name!r}: {problem}")
 
         other = TurretPolicy(morphology, morphology.num_actuators, self.cfg).to(self._bias.device)
         report = other.initialise_from(self)

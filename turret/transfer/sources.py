@@ -1,45 +1,27 @@
-"""Loading and checking source policies, and the ``turret-transfer`` method's factory."""
+"""Checking source policies (``turret.transfer.start.load_source`` loads them), and the
+``turret-transfer`` method's factory."""
 
 from __future__ import annotations
 
 import logging
 
-from turret.algos.loading import resolve_source, source_record
+from turret.algos.loading import source_record
 from turret.algos.policy import EnvInfo, MethodSpec, register_method
+from turret.envs.features import feature_set_mismatch
 from turret.errors import CheckpointError, ConfigError
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
-from turret.transfer.start import best_source, nearest_source, source_returns
+from turret.transfer.start import best_source, load_source, nearest_source, source_returns
 
 log = logging.getLogger(__name__)
 
 
-def load_source(source: str) -> tuple[TurretPolicy, dict]:
-    """Loads a frozen structured source policy; returns ``(policy, meta)``.
-
-    Raises:
-        CheckpointError: missing or corrupt checkpoint, or not a structured policy.
-    """
-    from turret.algos.loading import load_policy
-
-    path = resolve_source(source)
-    policy, meta = load_policy(path)
-    if isinstance(policy, TransferPolicy):
-        # a transferred target is a structured policy of its robot like any other
-        policy = policy.target
-    if not isinstance(policy, TurretPolicy):
-        raise CheckpointError(
-            f"source {source!r} is a {meta.get('method')!r} policy; transfer needs structured "
-            "sources trained with `turret train --method turret` (an MLP cannot read another "
-            "robot's graph); MLP `ppo` sources are the CAT baseline's: `turret transfer "
-            "--method cat`."
-        )
-    return policy, meta
-
-
 def check_compatible(target: TurretPolicy, source: TurretPolicy, name: str) -> None:
     """docs/spec.md §4: lateral mixing needs equal hidden widths and a shared embedding width."""
+    mismatch = feature_set_mismatch(source.morphology, target.morphology)
+    if mismatch is not None:
+        raise CheckpointError(f"source {name!r} cannot be mixed into the target: {mismatch}.")
     t, s = target.cfg, source.cfg
     problems = []
     if tuple(s.out_hidden) != tuple(t.out_hidden):

@@ -1,4 +1,4 @@
-"""Which trained policy a transfer's target starts as.
+"""Which trained policy a transfer's target starts as, and loading the sources.
 
 ``TransferConfig.init_target`` starts the target as one of its sources, chosen by
 ``TransferConfig.start_rule``: ``nearest`` (the robot nearest in number of actions, read from
@@ -12,16 +12,41 @@ from __future__ import annotations
 
 import functools
 import json
+from typing import Any
 
 import numpy as np
 import torch
 
 from turret.algos.loading import source_meta
 from turret.envs.registry import resolve
+from turret.errors import CheckpointError
 from turret.persist.config import RunConfig
 
 #: Env seed of the first episode of ``source_returns`` (the same episodes for every source).
 RANK_SEED = 2_000_003
+
+
+def load_source(source: str) -> tuple[Any, dict]:
+    """Loads a frozen structured source policy; returns ``(TurretPolicy, meta)``.
+
+    Raises:
+        CheckpointError: missing or corrupt checkpoint, or not a structured policy.
+    """
+    from turret.algos.loading import load_policy, resolve_source
+    from turret.nn.structured import TurretPolicy
+
+    policy, meta = load_policy(resolve_source(source))
+    if meta.get("method") == "turret-transfer":
+        # a transferred target is a structured policy of its robot like any other
+        policy = policy.target
+    if not isinstance(policy, TurretPolicy):
+        raise CheckpointError(
+            f"source {source!r} is a {meta.get('method')!r} policy; transfer needs structured "
+            "sources trained with `turret train --method turret` (an MLP cannot read another "
+            "robot's graph); MLP `ppo` sources are the CAT baseline's: `turret transfer "
+            "--method cat`."
+        )
+    return policy, meta
 
 
 def nearest_source(action_dims: list[int], action_dim: int) -> int:
@@ -57,7 +82,6 @@ def _source_returns(
 ) -> tuple[float, ...]:
     from turret.algos.evaluate import evaluate_episodes
     from turret.envs.registry import make
-    from turret.transfer.sources import load_source
 
     kwargs = json.loads(env_kwargs_json)
     env = make(env_id, obs_mode="graph", **kwargs)
