@@ -19,6 +19,7 @@ from turret.algos.ppo import train
 from turret.errors import ConfigError
 from turret.nn.structured import StructuredConfig
 from turret.transfer import sources as sources_module
+from turret.transfer import start as start_module
 from turret.transfer.config import TRANSFER_PRESETS, TransferConfig
 from turret.transfer.sources import load_source, make_transfer_policy
 from turret.transfer.start import RANK_SEED, _source_returns, best_source, source_returns
@@ -122,9 +123,8 @@ def test_source_returns_are_each_sources_mean_action_episodes_on_the_target(tmp_
 def test_the_evaluation_rule_starts_as_the_best_source_not_the_nearest(tmp_path, monkeypatch):
     paths = [_save_source(tmp_path, f"Centipede-{n}", PJ, seed=n) for n in (4, 6)]
     scores = {(paths[0], paths[1]): (9.0, 3.0)}  # the nearest (Centipede-6) scores lower
-    monkeypatch.setattr(
-        sources_module, "source_returns", lambda s, env, kw, episodes: scores[tuple(s)]
-    )
+    for module in (sources_module, start_module):  # the scores and the start's rule
+        monkeypatch.setattr(module, "source_returns", lambda s, env, kw, episodes: scores[tuple(s)])
     cfg = TransferConfig(sources=tuple(paths), preset="multi", target=PJ, rank_episodes=3)
     policy = make_transfer_policy(_short_info("Centipede-8"), cfg)
     assert policy.init_report["source"] == paths[0]

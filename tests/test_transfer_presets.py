@@ -16,7 +16,8 @@ from turret.nn.structured import StructuredConfig
 from turret.persist.checkpoint import policy_meta, save_policy
 from turret.persist.config import PPOConfig, field_defaults, from_dict, to_dict
 from turret.transfer.config import TRANSFER_PRESETS, TransferConfig
-from turret.transfer.sources import load_source, make_transfer_policy, nearest_source
+from turret.transfer.sources import load_source, make_transfer_policy
+from turret.transfer.start import nearest_source
 
 PJ = StructuredConfig(action_decoder="per_joint", **SIZES)
 

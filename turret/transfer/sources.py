@@ -12,7 +12,7 @@ from turret.errors import CheckpointError, ConfigError
 from turret.nn.structured import TurretPolicy, make_turret_policy
 from turret.transfer.config import TransferConfig
 from turret.transfer.policy import TransferPolicy
-from turret.transfer.start import best_source, load_source, nearest_source, source_returns
+from turret.transfer.start import load_source, source_returns, start_index
 
 log = logging.getLogger(__name__)
 
@@ -78,10 +78,10 @@ def make_transfer_policy(env_info: EnvInfo, cfg: TransferConfig) -> TransferPoli
     if cfg.kickstart:
         policy.set_source_returns(list(returns))
     if cfg.init_target:
-        if cfg.start_rule == "evaluation":
-            i = best_source(list(returns))
-        else:
-            i = nearest_source([s.log_std.numel() for s in sources], target.log_std.numel())
+        i = start_index(
+            cfg.sources, cfg.start_rule, env_info.env_id, env_info.env_kwargs,
+            cfg.rank_episodes, target.log_std.numel(),
+        )  # fmt: skip
         resolved = source_record(cfg.sources[i])
         policy.init_report = {
             "source": cfg.sources[i],

@@ -103,18 +103,29 @@ def _source_returns(
 
 
 def start_index(
-    sources: tuple[str, ...], rule: str, env_id: str, env_kwargs: dict, episodes: int
+    sources: tuple[str, ...],
+    rule: str,
+    env_id: str,
+    env_kwargs: dict,
+    episodes: int,
+    action_dim: int | None = None,
 ) -> int:
-    """Index in ``sources`` of the one the target starts as under ``rule``."""
+    """Index in ``sources`` of the one the target starts as under ``rule``: the one rule
+    that ``make_transfer_policy``, ``own_robot_start`` and ``start_source`` all follow.
+
+    ``nearest`` compares each source's number of actions (checkpoint metadata) with the
+    target's, ``action_dim``, building the target env only when it is not given.
+    """
     if rule == "evaluation":
         return best_source(list(source_returns(sources, env_id, env_kwargs, episodes)))
-    from turret.envs.registry import make
+    if action_dim is None:
+        from turret.envs.registry import make
 
-    env = make(env_id, **env_kwargs)
-    try:
-        action_dim = int(env.action_space.shape[0])
-    finally:
-        env.close()
+        env = make(env_id, **env_kwargs)
+        try:
+            action_dim = int(env.action_space.shape[0])
+        finally:
+            env.close()
     return nearest_source([source_meta(s)["env"]["action_dim"] for s in sources], action_dim)
 
 
@@ -143,11 +154,11 @@ def own_robot_start(
     own = [(resolve(e["env_id"]), e.get("env_kwargs", {})) == target for e in envs]
     if not any(own):
         return None
-    if rule == "evaluation" and not run.init_from:
-        start = start_index(tuple(starts), rule, run.env, run.env_kwargs_dict, episodes)
-    else:
-        dims = [e["action_dim"] for e in envs]
-        start = nearest_source(dims, envs[own.index(True)]["action_dim"])
+    # an own-robot source has the target's number of actions: no need to build the robot;
+    # an --init-from start is the only candidate, so there is nothing to evaluate
+    action_dim = envs[own.index(True)]["action_dim"]
+    rule = "nearest" if run.init_from else rule
+    start = start_index(tuple(starts), rule, run.env, run.env_kwargs_dict, episodes, action_dim)
     return starts[start] if own[start] else None
 
 
