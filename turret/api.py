@@ -151,7 +151,8 @@ def load(
     Args:
         name_or_run_dir: A zoo name (``turret zoo``), a run directory or a checkpoint.
         env: Act on this robot instead of the one it was trained on (graph methods rebind
-            their weights to its graph, as ``turret eval --env`` does).
+            their weights to its graph, as ``turret eval --env`` does); a policy trained on
+            several robots acts on the first of them unless told another.
         env_kwargs: Env constructor arguments (default: those of training; for another
             robot ``env``, none but the node feature set the policy was trained with).
         device: Where the network runs (``"cpu"``, ``"cuda"``).
@@ -165,8 +166,9 @@ def load(
     path = Path(name_or_run_dir)
     policy, meta = load_policy(path if path.exists() else resolve_source(str(name_or_run_dir)))
     trained = meta["env"]["env_id"]
-    env_id = env or trained
-    if env_kwargs is None and env_id == trained:
+    robots = (meta["env"].get("robots") or {}).get("names", [])
+    env_id = env or (robots[0] if robots else trained)  # a robot set's policy: its first
+    if env_kwargs is None and (env_id == trained or env_id in robots):
         env_kwargs = meta["env"].get("env_kwargs", {})
     elif env_kwargs is None:
         # another robot, made as turret.make makes it, but with the policy's feature set

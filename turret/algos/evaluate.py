@@ -120,3 +120,30 @@ def measure_jumpstart(
         "deterministic": False,
         "seed": eval_seed,
     }
+
+
+def measure_robots(
+    policy: nn.Module,
+    robots: Any,
+    episodes: int,
+    seed: int,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """``measure_jumpstart`` on every robot of a multi-robot policy's set, each with its own
+    plain policy (``for_morphology``): ``{"mean": the robots' mean, "std", "episodes",
+    "robots": {name: that robot's measure_jumpstart}}``."""
+    per = {
+        name: measure_jumpstart(
+            policy.for_morphology(m), name, "graph", episodes, seed, env_kwargs
+        )
+        for name, m in zip(robots.names, robots.morphologies, strict=True)
+    }  # fmt: skip
+    means = [r["mean"] for r in per.values()]
+    return {
+        "episodes": episodes,
+        "mean": float(np.mean(means)),
+        "std": float(np.std(means)),
+        "robots": per,
+        "deterministic": False,
+        "seed": seed + JUMPSTART_SEED_OFFSET,
+    }

@@ -148,6 +148,7 @@ def load_policy(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
         CheckpointError: missing/corrupt files or weights that do not fit the network.
     """
     from turret.algos.policy import EnvInfo, get_method
+    from turret.envs.robot_set import RobotSet
     from turret.persist.config import from_dict
 
     state, meta = load_checkpoint(_resolve_policy_stem(path))
@@ -158,12 +159,14 @@ def load_policy(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
     except KeyError as e:
         raise CheckpointError(f"checkpoint {path} lacks {e}; it is not a policy checkpoint") from e
     morphology = _morphology(env) if spec.obs_mode == "graph" else None
+    robots = RobotSet.from_dict(env["robots"]) if env.get("robots") else None
     info = EnvInfo(
         env["env_id"],
         tuple(env["obs_shape"]),
         int(env["action_dim"]),
         morphology,
         dict(env.get("env_kwargs", {})),
+        robots,
     )
     policy = spec.factory(info, model_cfg)
     try:

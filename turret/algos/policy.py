@@ -34,6 +34,7 @@ from torch.distributions import Normal
 
 from turret.algos.normalize import RunningNorm
 from turret.envs.morphology import Morphology
+from turret.envs.robot_set import RobotSet
 from turret.errors import ConfigError
 
 
@@ -52,6 +53,9 @@ class EnvInfo:
     env without one (e.g. a plain gymnasium task), which only flat methods accept."""
     env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Env constructor arguments the env was made with (``RunConfig.env_kwargs``)."""
+    robots: RobotSet | None = None
+    """The robots of a multi-robot run (``env_id`` names a set; ``morphology`` is its first
+    robot's), or None for one robot."""
 
 
 @runtime_checkable

@@ -35,7 +35,7 @@ import torch
 from threadpoolctl import threadpool_limits
 from torch import nn
 
-from turret.algos.evaluate import measure_jumpstart
+from turret.algos.evaluate import measure_jumpstart, measure_robots
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
 from turret.algos.policy import MethodSpec, evaluate_actions, evaluate_rollout, get_method
@@ -356,10 +356,15 @@ def start(
         if hasattr(policy, "set_training_progress"):
             policy.set_training_progress(0.0)  # p as in the first rollout
         log.info("jumpstart: %d episodes of the initial policy", cfg.jumpstart_episodes)
-        jump = measure_jumpstart(
-            policy, cfg.env, spec.obs_mode, cfg.jumpstart_episodes, cfg.seed,
-            cfg.env_kwargs_dict,
-        )  # fmt: skip
+        if envs.robots is not None:
+            jump = measure_robots(
+                policy, envs.robots, cfg.jumpstart_episodes, cfg.seed, cfg.env_kwargs_dict
+            )
+        else:
+            jump = measure_jumpstart(
+                policy, cfg.env, spec.obs_mode, cfg.jumpstart_episodes, cfg.seed,
+                cfg.env_kwargs_dict,
+            )  # fmt: skip
         atomic_write_json(run.path / "jumpstart.json", jump)
     envs.reset()
     return {"update": 0, "global_step": 0, "elapsed": 0.0}
@@ -368,15 +373,15 @@ def start(
 # --------------------------------------------------------------------------- one update
 
 
-def collect_rollout(t: Training) -> tuple[list[float], list[int]]:
+def collect_rollout(t: Training) -> tuple[list[float], list[int], list[int]]:
     """``T`` steps of every env with sampled actions, into ``t.buffers``.
 
     Returns:
-        The returns and lengths of the episodes that ended during the rollout.
+        The returns, lengths and env indices of the episodes that ended during the rollout.
     """
     b, p = t.buffers, t.cfg.ppo
     T, E = b.dones.shape
-    ep_returns, ep_lengths = [], []
+    ep_returns, ep_lengths, ep_envs = [], [], []
     t.policy.eval()
     with torch.no_grad():
         for i in range(T):
@@ -393,8 +398,9 @@ def collect_rollout(t: Training) -> tuple[list[float], list[int]]:
             b.dones[i] = dones
             ep_returns += step.episode_returns.tolist()
             ep_lengths += step.episode_lengths.tolist()
+            ep_envs += step.episode_envs.tolist()
     t.global_step += T * E
-    return ep_returns, ep_lengths
+    return ep_returns, ep_lengths, ep_envs
 
 
 def rollout_batch(t: Training) -> tuple[torch.Tensor, ...]:
@@ -410,8 +416,8 @@ def rollout_batch(t: Training) -> tuple[torch.Tensor, ...]:
     b_obs = b.obs.reshape(T * E, *b.obs.shape[2:])
     b_actions = b.actions.reshape(T * E, -1)
     with torch.no_grad():
-        if p.norm_obs:
-            t.policy.obs_normalizer.update(b_obs)
+        if p.norm_obs:  # a policy of padded batches updates with its real entries only
+            getattr(t.policy, "update_obs_normalizer", t.policy.obs_normalizer.update)(b_obs)
         ev = evaluate_rollout(t.policy, b.obs, b.actions, b.next_obs, b.dones, p.minibatch_size)
         advantages, returns = compute_gae(
             b.rewards, ev.values, ev.next_values, b.terminated, b.dones, p.gamma, p.gae_lambda
@@ -477,24 +483,30 @@ def optimize(t: Training, batch: tuple[torch.Tensor, ...], update: int) -> dict[
 def metrics_row(
     t: Training,
     update: int,
-    episodes: tuple[list[float], list[int]],
+    episodes: tuple[list[float], list[int], list[int]],
     batch: tuple[torch.Tensor, ...],
     losses: dict[str, Any],
     t_rollout: float,
     t_optimize: float,
 ) -> dict[str, Any]:
     """The update's row of ``metrics.csv`` (and TensorBoard)."""
-    ep_returns, ep_lengths = episodes
+    ep_returns, ep_lengths, ep_envs = episodes
     values, returns = batch[5], batch[4]
     now = time.perf_counter()
     session_step = t.progress["global_step"]
     epochs = losses.pop("losses/epochs")
+    robots = robot_returns(t.envs, ep_returns, ep_envs)
+    ret = float(np.mean(ep_returns)) if ep_returns else math.nan
+    if robots:  # a robot set's return is its robots' mean: short episodes do not outweigh
+        means = [v for k, v in robots.items() if k.endswith("episodic_return") and v == v]
+        ret = float(np.mean(means)) if means else math.nan
     return {
         "global_step": t.global_step,
         "update": update + 1,
-        "charts/episodic_return": float(np.mean(ep_returns)) if ep_returns else float("nan"),
+        "charts/episodic_return": ret,
         "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
         "charts/episodes": len(ep_returns),
+        **robots,
         "charts/learning_rate": t.lr,
         **losses,
         "losses/explained_variance": explained_variance(values, returns),
@@ -507,6 +519,21 @@ def metrics_row(
     }
 
 
+def robot_returns(envs: VecEnv, ep_returns: list[float], ep_envs: list[int]) -> dict[str, float]:
+    """Per robot of a multi-robot batch: ``robots/NAME/episodic_return`` (NaN where none
+    ended) and ``robots/NAME/episodes``; nothing for one robot."""
+    if envs.robots is None:
+        return {}
+    robot_of = envs.env_robots[np.asarray(ep_envs, dtype=np.int64)]
+    returns = np.asarray(ep_returns, dtype=np.float64)
+    row: dict[str, float] = {}
+    for k, name in enumerate(envs.robots.names):
+        mine = returns[robot_of == k]
+        row[f"robots/{name}/episodic_return"] = float(mine.mean()) if mine.size else math.nan
+        row[f"robots/{name}/episodes"] = int(mine.size)
+    return row
+
+
 #: Stride of the periodic evaluations' env and RNG seeds, from the jumpstart's.
 EVAL_SEED_STRIDE = 7919
 
@@ -515,13 +542,26 @@ def evaluation(t: Training, update: int) -> dict[str, float]:
     """``--eval-every``: the policy's mean return over ``eval_episodes`` whole episodes after
     this update (NaN in the updates between), measured as the jumpstart is (sampled actions,
     fresh envs, a forked RNG: training goes on exactly as without it)."""
-    cfg = t.cfg
+    cfg, robots = t.cfg, t.envs.robots
+    names = () if robots is None else robots.names
     if (update + 1) % cfg.eval_every and update + 1 < cfg.num_updates:
-        return {"eval/return": math.nan, "eval/return_std": math.nan, "eval/length": math.nan}
+        return {
+            "eval/return": math.nan, "eval/return_std": math.nan, "eval/length": math.nan,
+            **{f"robots/{name}/eval_return": math.nan for name in names},
+        }  # fmt: skip
+    seed = cfg.seed + EVAL_SEED_STRIDE * (update + 1)
+    if robots is not None:  # each robot's mean; the row's return is their mean
+        result = measure_robots(t.policy, robots, cfg.eval_episodes, seed, cfg.env_kwargs_dict)
+        per = result["robots"]
+        return {
+            "eval/return": result["mean"],
+            "eval/return_std": result["std"],
+            "eval/length": float(np.mean([r["terms"]["length"] for r in per.values()])),
+            **{f"robots/{name}/eval_return": per[name]["mean"] for name in names},
+        }
     result = measure_jumpstart(
-        t.policy, cfg.env, t.spec.obs_mode, cfg.eval_episodes,
-        cfg.seed + EVAL_SEED_STRIDE * (update + 1), cfg.env_kwargs_dict,
-    )  # fmt: skip
+        t.policy, cfg.env, t.spec.obs_mode, cfg.eval_episodes, seed, cfg.env_kwargs_dict
+    )
     if hasattr(t.policy, "training_metrics"):
         t.policy.training_metrics()  # drop what the evaluation added to the rollout statistics
     return {

@@ -294,3 +294,25 @@ def gaussian_log_prob_entropy(
     log_prob = -0.5 * z.pow(2).sum(-1) - log_norm
     entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum().expand(mean.shape[0])
     return log_prob, entropy
+
+
+def masked_gaussian_log_prob_entropy(
+    mean: Tensor, log_std: Tensor, actions: Tensor, mask: Tensor
+) -> tuple[Tensor, Tensor]:
+    """``gaussian_log_prob_entropy`` over each sample's real actions only (a multi-robot
+    batch, whose samples have their own std and padded actions).
+
+    Args:
+        mean: ``[B, A]``.
+        log_std: ``[B, A]`` (each sample's robot's).
+        actions: ``[B, A]``.
+        mask: Bool ``[B, A]``: True for a real action.
+
+    Returns:
+        ``(log_prob [B], entropy [B])``, sums over the real actions.
+    """
+    keep = mask.to(mean.dtype)
+    z = (actions - mean) * torch.exp(-log_std)
+    log_prob = ((-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)) * keep).sum(-1)
+    entropy = ((0.5 + 0.5 * math.log(2 * math.pi) + log_std) * keep).sum(-1)
+    return log_prob, entropy

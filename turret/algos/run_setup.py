@@ -18,6 +18,7 @@ from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
 from turret.algos.policy import EnvInfo, MethodSpec, Policy
 from turret.algos.vec_env import VecEnv, make_env
+from turret.envs.robot_set import RobotSet, make_robot_env, robot_names
 from turret.errors import CheckpointError, ConfigError
 from turret.persist.config import RunConfig, to_dict
 from turret.persist.provenance import code_version
@@ -159,14 +160,37 @@ def resolve_device(name: str) -> torch.device:
 
 
 def make_vec_env(cfg: RunConfig, spec: MethodSpec) -> VecEnv:
-    """The run's envs: ``num_envs`` copies of ``cfg.env`` in ``spec.obs_mode``."""
-    fn = functools.partial(make_env, cfg.env, spec.obs_mode, cfg.env_kwargs_dict)
-    return VecEnv([fn] * cfg.num_envs, seed=cfg.seed, threads=cfg.env_threads)
+    """The run's envs: ``num_envs`` copies of ``cfg.env`` in ``spec.obs_mode``; for a robot
+    set (``turret.envs.robot_set``) an equal share of each robot's, padded to the set.
+
+    Raises:
+        ConfigError: a robot set for a method other than ``turret``, or envs that do not
+            split equally between its robots.
+    """
+    names = robot_names(cfg.env)
+    if names is None:
+        fn = functools.partial(make_env, cfg.env, spec.obs_mode, cfg.env_kwargs_dict)
+        return VecEnv([fn] * cfg.num_envs, seed=cfg.seed, threads=cfg.env_threads)
+    if spec.name != "turret":
+        raise ConfigError(
+            f"--env {cfg.env} names several robots; one policy trains on several robots "
+            f"with --method turret only (got {spec.name!r})"
+        )
+    robots = RobotSet.build(names, cfg.env_kwargs_dict)
+    env_robots = robots.env_robots(cfg.num_envs)
+    fns = [
+        functools.partial(make_robot_env, robots, int(k), cfg.env_kwargs_dict) for k in env_robots
+    ]
+    envs = VecEnv(fns, seed=cfg.seed, threads=cfg.env_threads)
+    envs.robots, envs.env_robots = robots, env_robots
+    return envs
 
 
 def env_info_of(envs: VecEnv, env_id: str, env_kwargs: dict[str, Any] | None = None) -> EnvInfo:
     morphology = getattr(envs.envs[0].unwrapped, "morphology", None)
-    return EnvInfo(env_id, envs.obs_shape, envs.action_dim, morphology, dict(env_kwargs or {}))
+    return EnvInfo(
+        env_id, envs.obs_shape, envs.action_dim, morphology, dict(env_kwargs or {}), envs.robots
+    )
 
 
 def build_policy(spec: MethodSpec, info: EnvInfo, model_cfg: Any) -> nn.Module:

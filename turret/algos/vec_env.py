@@ -91,6 +91,8 @@ class StepResult(NamedTuple):
     """``[k]`` undiscounted raw returns of the episodes that ended in this step."""
     episode_lengths: np.ndarray
     """``[k]`` lengths of those episodes."""
+    episode_envs: np.ndarray
+    """``[k]`` the indices of the envs whose episodes those are."""
 
 
 def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
@@ -222,6 +224,10 @@ class VecEnv:
         self._actions = np.zeros((e, self.action_dim), dtype=np.float64)
         self.infos: list[dict[str, Any]] = [{} for _ in range(e)]
         """Each env's ``info`` of the last step (before an automatic reset)."""
+        self.robots: Any = None
+        """The ``RobotSet`` of a batch of several robots (``make_vec_env``), else None."""
+        self.env_robots: np.ndarray | None = None
+        """``[E]`` each env's robot index in ``robots``, or None."""
 
     def reset(self) -> np.ndarray:
         """Seeds and resets every env; returns the ``[E, *obs_shape]`` observation buffer."""
@@ -277,6 +283,7 @@ class VecEnv:
             truncated=self._truncated,
             episode_returns=self._final_return[done],
             episode_lengths=self._final_length[done],
+            episode_envs=np.flatnonzero(done),
         )
 
     def _adaptive_step(self) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -40,6 +41,20 @@ def early_stop_fraction(run_dir: str | Path) -> float:
     epochs = json.loads((path / "config.json").read_text())["run"]["ppo"].get("update_epochs", 10)
     _, done = read_curve(path, "losses/epochs")  # empty when the run logs no epochs
     return float(np.mean(done < epochs)) if len(done) else float("nan")
+
+
+#: ``metrics.csv`` columns of a multi-robot run: ``robots/{robot}/episodic_return``.
+ROBOT_RETURN = re.compile(r"robots/(.+)/episodic_return")
+
+
+def robot_final_returns(run_dir: str | Path) -> dict[str, float]:
+    """``{robot: final return}`` of each robot of a multi-robot run (``final_return`` of its
+    training episodes); empty for a run of one robot."""
+    path = Path(run_dir) / "metrics.csv"
+    with path.open(newline="") as f:
+        header = next(csv.reader(f), [])
+    robots = [m.group(1) for m in map(ROBOT_RETURN.fullmatch, header) if m]
+    return {r: final_return(*read_curve(run_dir, f"robots/{r}/episodic_return")) for r in robots}
 
 
 #: ``metrics.csv`` columns of a transfer's source weights: ``transfer/omega_{i}_{robot}``.

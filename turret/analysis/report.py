@@ -45,6 +45,7 @@ from turret.analysis.metrics import (
     final_return,
     omega_first_half,
     read_curve,
+    robot_final_returns,
     run_jumpstart,
     truncate,
 )
@@ -184,6 +185,12 @@ def task_table(
         for metric, vals in per_run[lb].items():
             row[metric] = iqm_ci(vals)
             row[f"{metric}_runs"] = vals
+        per_robot = [robot_final_returns(p) for p in paths[lb]]
+        if per_robot and per_robot[0]:  # one policy of several robots: each robot's final
+            row["robots"] = {
+                name: iqm_ci(np.array([f.get(name, np.nan) for f in per_robot]))
+                for name in per_robot[0]
+            }
         if threshold is not None:
             times = np.array([time_to_threshold(s, v, threshold) for s, v in curves[lb]])
             row["time_to_threshold"] = float(np.median(times))
@@ -338,6 +345,10 @@ def summary(
             for k in ("time_to_threshold", "reached", "at_start", "transfer_ratio", "early_stops"):
                 if k in row:
                     entry[k] = _number(row[k])
+            if "robots" in row:
+                entry["robots_final"] = {
+                    n: [_number(x) for x in v] for n, v in row["robots"].items()
+                }
             if "omega" in row:
                 entry["omega_first_half"] = [_number(w) for w in row["omega"]]
                 entry["omega_entropy_first_half"] = _number(row["omega_entropy"])
@@ -373,6 +384,7 @@ def _task_lines(task: str, rows: list[dict[str, Any]], thr: float | None, given:
             f"{_fmt(row['auc'])} | {_fmt(row['final'])} | {ttt} | {ratio} | {early} | "
             f"{_omega_cell(row)} |"
         )
+    lines += _robot_lines(rows)
     low = [f"{r['label']} ({r['at_start']}/{r['runs']})" for r in rows if r.get("at_start")]
     if low:
         lines += [
@@ -382,6 +394,22 @@ def _task_lines(task: str, rows: list[dict[str, Any]], thr: float | None, given:
             f"`--threshold {task}=RETURN` above their jumpstart to compare speeds.",
         ]
     return [*lines, ""]
+
+
+def _robot_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The final return of each robot of the rows that trained one policy on several."""
+    multi = [r for r in rows if "robots" in r]
+    if not multi:
+        return []
+    names = list(dict.fromkeys(n for r in multi for n in r["robots"]))
+    lines = [
+        "", "Each robot of a set, final return of its training episodes, IQM [95% CI]:", "",
+        "| method | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names),
+    ]  # fmt: skip
+    for r in multi:
+        cells = [_fmt(r["robots"][n]) if n in r["robots"] else "-" for n in names]
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _results_table(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:

@@ -117,10 +117,13 @@ def _parse(name: str, argv: list[str]) -> tuple[Any, Callable[[Any], None]]:
     """The parsed options of command ``name`` and the function to call with them."""
     import tyro
 
-    from turret.cli.options import config, options, rewrite
+    from turret.cli.options import config, join_repeated, options, rewrite
+    from turret.envs.robot_set import SEPARATOR
 
     made, fn = COMMANDS[name]
     argv, warnings = rewrite(argv, DEPRECATED.get(name, {}), KEPT.get(name))
+    if name == "train":  # --env A --env B: one policy for several robots (the set A+B)
+        argv = join_repeated(argv, "--env", SEPARATOR)
     for warning in warnings:
         print(f"turret {name}: {warning}", file=sys.stderr)
     fixed = isinstance(made, type)

@@ -206,3 +206,29 @@ def rewrite(
             warnings.append(f"{flag} is deprecated (it goes in the next release); use {kept[flag]}")
         out.append(flag + eq + value)
     return out, list(dict.fromkeys(warnings))
+
+
+def join_repeated(argv: list[str], flag: str, sep: str) -> list[str]:
+    """``argv`` with every ``flag VALUE`` (or ``flag=VALUE``) merged into one, in the first
+    one's place, the values joined by ``sep``: ``--env A --env B`` -> ``--env A+B``.
+    Unchanged where ``flag`` occurs once or not at all."""
+    out, found, slot = [], [], None
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == flag and i + 1 < len(argv):
+            value, i = argv[i + 1], i + 2
+        elif arg.startswith(flag + "="):
+            value, i = arg.partition("=")[2], i + 1
+        else:
+            out.append(arg)
+            i += 1
+            continue
+        if slot is None:
+            slot = len(out)
+            out.append(None)
+        found.append(value)
+    if slot is None:
+        return list(argv)
+    out[slot : slot + 1] = [flag, sep.join(found)]
+    return out

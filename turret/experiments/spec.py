@@ -311,6 +311,7 @@ def plan(
     from turret.algos.loading import resolve_source
     from turret.algos.policy import get_method
     from turret.envs.registry import resolve
+    from turret.envs.robot_set import robot_names
 
     if scale not in spec.scales:
         raise ConfigError(
@@ -324,7 +325,8 @@ def plan(
         if unknown:
             raise ConfigError(f"{spec.path} [scales.{scale}]: unknown {kind}(s) {unknown}")
     for target in tasks:
-        resolve(target)
+        for robot in robot_names(target) or (target,):  # a robot set: each of its robots
+            resolve(robot)
         for source in spec.tasks[target]:
             resolve_source(source)
     seeds = scale_seeds(spec, scale) + seeds_beyond_scale(spec, scale, extra_seeds)

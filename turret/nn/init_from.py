@@ -114,7 +114,10 @@ def initialise_from(target: nn.Module, source: Any, parts: str = "all") -> dict[
             "--model.s-emb-dim and --model.out-hidden."
         )
     src_std = source.log_std.detach()
-    if src_std.shape == target.log_std.shape:
+    if hasattr(source, "log_std_for"):  # a policy of several robots: its std for this one
+        state["log_std"] = source.log_std_for(target.morphology).to(target.log_std.dtype)
+        how = "the source's std for this robot (a robot set's row, or its mean)"
+    elif src_std.shape == target.log_std.shape:
         state["log_std"] = src_std.clone()
         how = "copied"
     else:

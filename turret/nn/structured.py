@@ -280,6 +280,10 @@ class TurretPolicy(nn.Module):
 def make_turret_policy(env_info: EnvInfo, cfg: StructuredConfig | None = None) -> TurretPolicy:
     """Factory of the ``turret`` method (``factory(env_info, model_config) -> Policy``)."""
     cfg = cfg or StructuredConfig()
+    if env_info.robots is not None:  # several robots at once (turret.envs.robot_set)
+        from turret.nn.multi_robot import MultiRobotPolicy
+
+        return MultiRobotPolicy(env_info.robots, cfg)
     m = env_info.morphology
     if m is None:
         raise ConfigError(

@@ -208,6 +208,11 @@ def policy_meta(method: str, model_config: Any, env_info: Any, obs_mode: str) ->
             "obs_shape": list(env_info.obs_shape),
             "action_dim": env_info.action_dim,
             "morphology": None if morphology is None else morphology.to_dict(),
+            **(
+                {}
+                if getattr(env_info, "robots", None) is None
+                else {"robots": env_info.robots.to_dict()}
+            ),
         },
         "code_version": code_version(),
     }

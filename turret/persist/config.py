@@ -92,7 +92,7 @@ class RunConfig:
     """One training run: ``turret train --env ENV --method METHOD ...``."""
 
     env: str = "Hopper"
-    """Env id: a robot name (Hopper, Centipede-8, ...), a registered gymnasium id or an MJCF path."""
+    """Env id: a robot name (Hopper, Centipede-8, ...), a registered gymnasium id or an MJCF path; several robots train one policy (`--env A --env B`, the id `A+B`, or a set such as `universal`; docs/robots.md)."""
     env_kwargs: str = ""
     """Env constructor arguments as a JSON object, e.g. '{"healthy_z_range": [0.2, 1.0], "ctrl_cost_weight": 0.1}' for your own MJCF robot (docs/robots.md)."""
     method: str = "ppo"
