@@ -250,3 +250,21 @@ def test_the_cli_trains_one_policy_on_two_robots(tmp_path):
     jump = json.loads((out / "jumpstart.json").read_text())
     assert set(jump["robots"]) == {"Hopper", "Ant"}
     assert jump["mean"] == pytest.approx(np.mean([r["mean"] for r in jump["robots"].values()]))
+
+
+def test_a_set_policy_is_a_transfer_source_for_a_robot_outside_the_set(tmp_path):
+    from turret.api import transfer
+
+    source = train(tiny(tmp_path / "set", total_timesteps=128), LOCAL).policy
+    run = transfer(
+        "Walker2d", [str(tmp_path / "set")], preset="multi", run_dir=tmp_path / "walker",
+        total_timesteps=128, num_envs=2, jumpstart_episodes=0,
+        ppo=dict(steps_per_update=128, num_minibatches=2, update_epochs=1),
+    )  # fmt: skip
+    report = json.loads((run.path / "init_from.json").read_text())
+    assert report["source"] == str(tmp_path / "set") and not report["fresh"]
+    assert report["log_std"].startswith("the source's std for this robot")
+    start = source.log_std_for(make("Walker2d").unwrapped.morphology)  # the set's mean
+    assert start.shape == (6,) and (start == start[0]).all()
+    # then x0.6, as for a start from any other robot's source
+    assert report["std_scale"] == f"x0.6: mean std {0.6 * float(start.exp().mean()):.3f}"

@@ -100,6 +100,10 @@ def robots_command(cfg: RobotsConfig) -> None:
             print(f"{name:<22} {text}")
         print(f"{'body variants':<22} {VARIANT_GRAMMAR}")
         print(f"{'any MJCF':<22} turret.make('robot.xml'): motor-actuated hinges, one root body")
+        from turret.envs.robot_set import ROBOT_SETS
+
+        for name, robots in ROBOT_SETS.items():  # one policy for several: --env NAME
+            print(f"{'set ' + name:<22} {', '.join(robots)}")
         return
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

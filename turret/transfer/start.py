@@ -151,7 +151,10 @@ def own_robot_start(
         return None
     envs = [source_meta(s)["env"] for s in starts]
     target = (resolve(run.env), run.env_kwargs_dict)
-    own = [(resolve(e["env_id"]), e.get("env_kwargs", {})) == target for e in envs]
+    own = [
+        not e.get("robots") and (resolve(e["env_id"]), e.get("env_kwargs", {})) == target
+        for e in envs
+    ]  # a policy of several robots is another robot's, even with the target among them
     if not any(own):
         return None
     # an own-robot source has the target's number of actions: no need to build the robot;
