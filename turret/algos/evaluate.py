@@ -147,3 +147,30 @@ def measure_robots(
         "deterministic": False,
         "seed": seed + JUMPSTART_SEED_OFFSET,
     }
+
+
+def start_observations(
+    policy: nn.Module,
+    env_id: str,
+    obs_mode: str,
+    steps: int,
+    num_envs: int,
+    seed: int,
+    env_kwargs: dict[str, Any] | None = None,
+) -> torch.Tensor:
+    """``[S, *obs_shape]`` raw observations (``S`` = ``steps`` rounded up to whole steps of
+    ``num_envs`` envs) that the policy's sampled actions reach on fresh envs, under a forked
+    torch RNG: what a start sees of a robot before it trains on it."""
+    envs = VecEnv([functools.partial(make_env, env_id, obs_mode, env_kwargs)] * num_envs, seed=seed)
+    device = next(policy.parameters()).device
+    seen = []
+    policy.eval()
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []), torch.no_grad():
+        torch.manual_seed(seed)
+        obs = envs.reset()
+        for _ in range(-(-steps // num_envs)):
+            seen.append(torch.from_numpy(obs.copy()))
+            action = policy.distribution(torch.from_numpy(obs).to(device)).sample()
+            obs = envs.step(action.cpu().numpy()).obs
+    envs.close()
+    return torch.cat(seen)

@@ -62,6 +62,17 @@ class FlatAdam:
         self._arrays = [t.numpy() for t in buffers] if on_cpu else None
         self._tmp = buffers[-1]
 
+    def mask_of(self, params: list[nn.Parameter]) -> torch.Tensor:
+        """Float ``[P]`` over the flat gradient: 1 where it belongs to one of ``params``."""
+        chosen = {id(q) for q in params}
+        mask = torch.zeros_like(self.grad)
+        offset = 0
+        for q in self.params:
+            if id(q) in chosen:
+                mask[offset : offset + q.numel()] = 1.0
+            offset += q.numel()
+        return mask
+
     def set_lr(self, lr: float) -> None:
         self.lr = lr
 

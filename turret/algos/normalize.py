@@ -38,6 +38,13 @@ class RunningNorm(nn.Module):
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
 
     @torch.no_grad()
+    def reset(self) -> None:
+        """Back to the statistics of a fresh normaliser (mean 0, variance 1, count 1e-4)."""
+        self.mean.zero_()
+        self.var.fill_(1.0)
+        self.count.fill_(1e-4)
+
+    @torch.no_grad()
     def update(self, x: Tensor) -> None:
         """Folds a batch into the running statistics (reduces over all leading dims)."""
         x = x.detach().to(torch.float64).reshape(-1, *self.shape)

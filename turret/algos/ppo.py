@@ -35,7 +35,7 @@ import torch
 from threadpoolctl import threadpool_limits
 from torch import nn
 
-from turret.algos.evaluate import measure_jumpstart, measure_robots
+from turret.algos.evaluate import measure_jumpstart, measure_robots, start_observations
 from turret.algos.flat_adam import FlatAdam
 from turret.algos.normalize import RewardScaler
 from turret.algos.policy import MethodSpec, evaluate_actions, evaluate_rollout, get_method
@@ -241,6 +241,8 @@ class Training:
     global_step: int
     lr: float
     """The learning rate (the adaptive schedule's, carried over by a resumed run)."""
+    value_mask: torch.Tensor | None = None
+    """``--ppo.value-warmup``: 1 over the value network's own entries of the flat gradient."""
     session_start: float = dataclasses.field(default_factory=time.perf_counter)
 
     def close(self) -> None:
@@ -264,6 +266,11 @@ def setup(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> Training:
         info = env_info_of(envs, cfg.env, cfg.env_kwargs_dict)
         device = resolve_device(cfg.device)
         policy, init_report = initial_policy(cfg, spec, info, model_cfg)
+        if cfg.ppo.value_warmup and not hasattr(policy, "value_parameters"):
+            raise ConfigError(
+                f"--ppo.value-warmup trains a value head alone; method {spec.name!r} has none "
+                "of its own (use --method turret or turret-transfer)"
+            )
         policy.to(device)  # before FlatAdam, which makes the parameters views of one buffer
         if cfg.compile and hasattr(policy, "compile_for_training"):
             log.info("--compile: %d networks compile on first use", policy.compile_for_training())
@@ -312,6 +319,7 @@ def setup(cfg: RunConfig, spec: MethodSpec, model_cfg: Any) -> Training:
         meta, progress, RolloutBuffers.zeros(cfg.steps_per_env, cfg.num_envs, envs, device),
         torch.from_numpy(envs.obs), device, global_step=progress["global_step"],
         lr=progress.get("lr", p.learning_rate),
+        value_mask=optimizer.mask_of(policy.value_parameters()) if p.value_warmup else None,
     )  # fmt: skip
 
 
@@ -330,6 +338,11 @@ def initial_policy(
     )
     if init_report is None:  # a method that starts from a source by itself (init_target)
         init_report = getattr(policy, "init_report", None)
+    if cfg.init_renormalize and init_report is None:
+        raise ConfigError(
+            "--init-renormalize re-estimates the normaliser of a start from a trained policy, "
+            "and this run starts from none: add --init-from (or a transfer's init_target)"
+        )
     if cfg.init_std_scale != 1.0:
         if init_report is None:
             raise ConfigError(
@@ -349,7 +362,10 @@ def start(
     envs: VecEnv,
     init_report: dict[str, Any] | None,
 ) -> dict[str, Any]:
-    """A fresh run's start: ``init_from.json``, the jumpstart episodes, the envs' reset."""
+    """A fresh run's start: ``--init-renormalize``, ``init_from.json``, the jumpstart
+    episodes, the envs' reset."""
+    if cfg.init_renormalize:
+        init_report = {**init_report, "renormalized": renormalize(policy, cfg, spec)}
     if init_report is not None:
         atomic_write_json(run.path / "init_from.json", init_report)
     if cfg.jumpstart_episodes:
@@ -368,6 +384,25 @@ def start(
         atomic_write_json(run.path / "jumpstart.json", jump)
     envs.reset()
     return {"update": 0, "global_step": 0, "elapsed": 0.0}
+
+
+#: Offset of ``--init-renormalize``'s env and RNG seeds from the run's seed.
+RENORMALIZE_SEED_OFFSET = 3_000_017
+
+
+def renormalize(policy: nn.Module, cfg: RunConfig, spec: MethodSpec) -> dict[str, Any]:
+    """``--init-renormalize``: the normaliser's statistics re-estimated from the start's own
+    states on this robot; returns what ``init_from.json`` records of it."""
+    norm = policy.obs_normalizer
+    before = norm.mean.clone()
+    obs = start_observations(
+        policy, cfg.env, spec.obs_mode, cfg.init_renormalize, cfg.num_envs,
+        cfg.seed + RENORMALIZE_SEED_OFFSET, cfg.env_kwargs_dict,
+    )  # fmt: skip
+    norm.reset()
+    norm.update(obs)
+    shift = (norm.mean - before).abs() / norm.var.sqrt()
+    return {"steps": len(obs), "mean_shift_in_new_stds": float(shift.mean())}
 
 
 # --------------------------------------------------------------------------- one update
@@ -448,6 +483,8 @@ def optimize(t: Training, batch: tuple[torch.Tensor, ...], update: int) -> dict[
             mb = [x[begin : begin + p.minibatch_size] for x in shuffled]
             t.optimizer.zero_grad()
             out = minibatch_gradients(t.policy, p, *mb)
+            if t.value_mask is not None and update < p.value_warmup:
+                t.optimizer.grad.mul_(t.value_mask)  # the value head alone learns
             grad_norm = t.optimizer.step()
             if not math.isfinite(grad_norm):
                 raise TurretError(

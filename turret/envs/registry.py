@@ -24,6 +24,7 @@ import os
 import re
 
 import gymnasium as gym
+import numpy as np
 
 from turret.errors import UnknownEnvError
 
@@ -263,8 +264,9 @@ def constructor_arguments(env_id: str) -> list[str]:
     from turret.envs.standard import STANDARD_ROBOTS
     from turret.envs.variants import PlanarEnv, QuadrupedEnv
 
-    # Every turret robot takes ``features`` (a Gymnasium robot's class does not name it).
-    extra = ["features"]
+    # Every turret robot takes ``features`` (a Gymnasium robot's class does not name it)
+    # and ``action_gear`` (``TorqueUnits``, applied by ``make``).
+    extra = ["features", "action_gear"]
     try:
         gym_id, _ = resolve(env_id)
         name = gym_id.removeprefix(f"{NAMESPACE}/").removesuffix("-v0")
@@ -301,4 +303,29 @@ def make(env_id: str, obs_mode: str = "graph", **kwargs) -> gym.Env:
             ...) and to ``gymnasium.make`` (``max_episode_steps``, ...).
     """
     gym_id, extra = resolve(env_id)
-    return gym.make(gym_id, obs_mode=obs_mode, **extra, **kwargs)
+    gear = kwargs.pop("action_gear", None)
+    env = gym.make(gym_id, obs_mode=obs_mode, **extra, **kwargs)
+    return env if gear is None else TorqueUnits(env, float(gear))
+
+
+class TorqueUnits(gym.ActionWrapper):
+    """Actions in the torque units of another robot: ``action_gear`` (an env argument)
+    makes action ``a`` on actuator ``j`` the torque ``a * action_gear``, that is the env's
+    action ``a * action_gear / gear_j`` (clipped to the actuator's range as always).
+
+    A policy trained on Hopper (gear 200) acts on Walker2d (gear 100) with the torques it
+    learned under ``--env-kwargs '{"action_gear": 200}'``: the same action, twice the
+    command, up to Walker2d's limit.
+    """
+
+    def __init__(self, env: gym.Env, action_gear: float):
+        super().__init__(env)
+        if not action_gear > 0:
+            raise ValueError(f"action_gear must be a positive gear, got {action_gear}")
+        gears = env.unwrapped.model.actuator_gear[:, 0]
+        self.scale = (action_gear / gears).astype(np.float64)
+        self.action_gear = action_gear
+
+    def action(self, action):
+        space = self.env.action_space
+        return np.clip(np.asarray(action, dtype=np.float64) * self.scale, space.low, space.high)

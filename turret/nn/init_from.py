@@ -15,7 +15,9 @@ weight of the target whose role exists in the source is copied:
 - ``log_std`` by joint: copied when the action counts match, otherwise every joint gets the
   source's mean log-std (a source that settled near std 0.27 should not restart at 1).
 
-With ``parts="G"`` (``--init-parts G``) only ``G``, the normaliser and ``log_std`` are
+With ``parts="actor"`` every weight but the value network's own is copied (its head, and its
+``G`` where it has one): a critic trained on another robot's returns is left out. With
+``parts="G"`` (``--init-parts G``) only ``G``, the normaliser and ``log_std`` are
 copied and both heads (``F_out``, the value head) start fresh: the study's question whether
 a source's representation helps a robot of another body plan when its head's actions do
 not (docs/transfer_study.md). With ``parts="std"`` only ``log_std`` is: a network trained
@@ -55,6 +57,7 @@ def _source_tensor(source_state: dict, key: str, shared: bool) -> torch.Tensor |
 #: ``parts`` of ``initialise_from``: which weights may be copied (``log_std`` always is).
 INIT_PARTS = {
     "all": None,  # every weight whose role exists in the source
+    "actor": ("obs_normalizer.", "actor."),  # all but the value network's own: a fresh critic
     "G": ("obs_normalizer.", "actor.G.", "critic.G."),  # the representation; fresh heads
     "std": (),  # nothing but log_std: a fresh network at the start's std (scratch's control)
 }

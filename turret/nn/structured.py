@@ -142,6 +142,12 @@ class TurretPolicy(nn.Module):
 
         return initialise_from(self, source, parts)
 
+    def value_parameters(self) -> list[nn.Parameter]:
+        """The value network's own parameters: its head, and its ``G`` where it has one
+        (``--ppo.value-warmup`` trains only these)."""
+        own = list(self.critic.F_out.parameters())
+        return own if self.shared_representation else own + list(self.critic.G.parameters())
+
     @property
     def shared_representation(self) -> bool:
         """True when actor and critic read one ``G`` (``critic.G is actor.G``)."""

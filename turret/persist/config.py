@@ -19,7 +19,7 @@ from typing import Any, Literal
 from turret.errors import ConfigError
 
 #: ``RunConfig.init_parts``: what ``--init-from`` copies (``turret.nn.init_from.INIT_PARTS``).
-InitParts = Literal["all", "G", "std"]
+InitParts = Literal["all", "actor", "G", "std"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +81,8 @@ class PPOConfig:
     """Divide rewards by the running std of the discounted return."""
     reward_clip: float = 10.0
     """Scaled rewards are clipped to [-reward_clip, reward_clip]."""
+    value_warmup: int = 0
+    """Train only the value head for this many first updates, the policy and the representation kept as they started (0: off): a critic that is fresh or was trained on another robot learns this robot's returns before its advantages steer the policy."""
 
     @property
     def minibatch_size(self) -> int:
@@ -115,13 +117,19 @@ class RunConfig:
     docs/transfer.md and docs/transfer_study.md; `turret transfer`'s default preset sets the
     adaptive rate by itself."""
     init_parts: InitParts = "all"
-    """What --init-from copies: all (every weight whose role exists in the source), G (the structured network's representation models, normaliser and log-std; both heads fresh) or std (only the log-std: from scratch at a start's initial std, the fair control of a transfer). Needs --init-from and --method turret (docs/transfer.md)."""
+    """What --init-from copies: all (every weight whose role exists in the source), actor (all but the value network's own weights: a fresh critic), G (the structured network's representation models, normaliser and log-std; both heads fresh) or std (only the log-std: from scratch at a start's initial std, the fair control of a transfer). Needs --init-from and --method turret (docs/transfer.md)."""
     init_std_scale: float = 1.0
     """Multiply the action std that a start from a trained policy copies (--init-from, or a
     transfer's init_target) by this; 1 keeps the source's. Needs a start.
 
     Below 1 the first rollouts sample nearer the source's mean action: a std tuned on the source's
     robot makes a bigger robot fall (docs/transfer_study.md)."""
+    init_renormalize: int = 0
+    """Before training, re-estimate the observation normaliser on this robot from this many env steps of the start policy (0: keep the start's); needs a start (--init-from or a transfer's).
+
+    A source's normaliser standardises its own robot's states; on another body the same slots
+    have other means and spreads. The steps sample the start's actions on envs and an RNG of
+    their own, so the training that follows is otherwise unchanged."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many updates (and always after the last)."""
     env_threads: int = 0
@@ -250,6 +258,11 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(
             f"--init-parts {cfg.init_parts} says what --init-from copies, and this run starts "
             "from none: add --init-from, or leave --init-parts at all"
+        )
+    if cfg.init_renormalize < 0 or p.value_warmup < 0:
+        raise ConfigError(
+            f"--init-renormalize (steps) and --ppo.value-warmup (updates) must be >= 0 (0 = "
+            f"off), got {cfg.init_renormalize} and {p.value_warmup}"
         )
     if cfg.eval_every < 0 or cfg.eval_episodes < 1:
         raise ConfigError(

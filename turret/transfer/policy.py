@@ -169,6 +169,10 @@ class TransferPolicy(nn.Module):
         (the sources stay as loaded)."""
         return self.target.initialise_from(source)
 
+    def value_parameters(self) -> list[nn.Parameter]:
+        """The target's value network's own parameters (``--ppo.value-warmup``)."""
+        return self.target.value_parameters()
+
     @property
     def graph(self):
         """The target robot's prepared graph, read by the target and by every source."""
