@@ -62,6 +62,7 @@ from turret.algos.run_setup import (
 )
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv
+from turret.envs.robot_set import robot_names as envs_of_set
 from turret.errors import CheckpointError, ConfigError, TurretError
 from turret.persist.checkpoint import (
     atomic_write_json,
@@ -338,6 +339,11 @@ def initial_policy(
     )
     if init_report is None:  # a method that starts from a source by itself (init_target)
         init_report = getattr(policy, "init_report", None)
+    if cfg.init_renormalize and envs_of_set(cfg.env):
+        raise ConfigError(
+            "--init-renormalize is for a start on one robot; a policy of several robots "
+            "updates its one normaliser from all of them as it trains"
+        )
     if cfg.init_renormalize and init_report is None:
         raise ConfigError(
             "--init-renormalize re-estimates the normaliser of a start from a trained policy, "
