@@ -270,7 +270,7 @@ def test_cli_init_parts_is_recorded_and_needs_a_start(tmp_path, capsys):
         main(_cli(tmp_path / "no-start", "--init-parts", "G"))
     assert "this run starts from none: add --init-from" in capsys.readouterr().err
     assert not (tmp_path / "no-start").exists()
-    with pytest.raises(ConfigError, match="--init-parts must be all, G or std, got 'heads'"):
+    with pytest.raises(ConfigError, match="--init-parts must be all, actor, G or std, got 'heads'"):
         validate(RunConfig(init_from=str(src), init_parts="heads"))  # a spec's typo
 
 

@@ -80,7 +80,7 @@ class Policy(Protocol):
 #: and free of import cycles. Add a module here to make its method known by name.
 BUILTIN_METHOD_MODULES: list[str] = [
     "turret.algos.mlp_policy",
-    "turret.nn.structured",
+    "turret.nn.turret_method",
     "turret.nn.nervenet",
     "turret.nn.swat",
     "turret.transfer.sources",

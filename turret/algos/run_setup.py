@@ -171,12 +171,12 @@ def make_vec_env(cfg: RunConfig, spec: MethodSpec) -> VecEnv:
     if names is None:
         fn = functools.partial(make_env, cfg.env, spec.obs_mode, cfg.env_kwargs_dict)
         return VecEnv([fn] * cfg.num_envs, seed=cfg.seed, threads=cfg.env_threads)
+    robots = RobotSet.build(names, cfg.env_kwargs_dict)  # an unknown robot is named first
     if spec.name != "turret":
         raise ConfigError(
             f"--env {cfg.env} names several robots; one policy trains on several robots "
             f"with --method turret only (got {spec.name!r})"
         )
-    robots = RobotSet.build(names, cfg.env_kwargs_dict)
     env_robots = robots.env_robots(cfg.num_envs)
     fns = [
         functools.partial(make_robot_env, robots, int(k), cfg.env_kwargs_dict) for k in env_robots

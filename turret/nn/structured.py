@@ -20,8 +20,9 @@ False reproduces the paper's zero rows), and ``F_out``'s hidden pre-activations 
 exposed and can be mixed (``lateral``) for the transfer.
 
 The parts (``RepresentationModel`` = ``G``, ``StructuredNet`` = ``G`` + head) are built in
-``turret.nn.structured_net`` and re-exported here; this module composes them into the
-``turret`` method. API for transfer and for running on another robot's graph: see
+``turret.nn.structured_net`` and re-exported here; this module composes them into
+``TurretPolicy``, the ``turret`` method on one robot (``turret.nn.turret_method`` registers
+the method). API for transfer and for running on another robot's graph: see
 ``TurretPolicy`` and ``docs/structured_policy.md``.
 """
 
@@ -32,7 +33,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal
 
 from turret.algos.normalize import RunningNorm
-from turret.algos.policy import EnvInfo, MethodSpec, register_method
+from turret.algos.policy import EnvInfo
 from turret.algos.ppo_math import gaussian_log_prob_entropy
 from turret.envs.features import feature_set_mismatch
 from turret.envs.morphology import Morphology
@@ -284,12 +285,8 @@ class TurretPolicy(nn.Module):
 
 
 def make_turret_policy(env_info: EnvInfo, cfg: StructuredConfig | None = None) -> TurretPolicy:
-    """Factory of the ``turret`` method (``factory(env_info, model_config) -> Policy``)."""
+    """The ``turret`` method's policy for one robot (``turret.nn.turret_method``)."""
     cfg = cfg or StructuredConfig()
-    if env_info.robots is not None:  # several robots at once (turret.envs.robot_set)
-        from turret.nn.multi_robot import MultiRobotPolicy
-
-        return MultiRobotPolicy(env_info.robots, cfg)
     m = env_info.morphology
     if m is None:
         raise ConfigError(
@@ -308,15 +305,3 @@ def make_turret_policy(env_info: EnvInfo, cfg: StructuredConfig | None = None) -
             f"morphology's {m.num_actuators} actuators."
         )
     return TurretPolicy(m, env_info.action_dim, cfg)
-
-
-register_method(
-    MethodSpec(
-        name="turret",
-        obs_mode="graph",
-        config_cls=StructuredConfig,
-        factory=make_turret_policy,
-        description="TURRET structured policy: GAT propagation + Set Transformer readout "
-        "(no transfer)",
-    )
-)
