@@ -268,3 +268,43 @@ def test_a_set_policy_is_a_transfer_source_for_a_robot_outside_the_set(tmp_path)
     assert start.shape == (6,) and (start == start[0]).all()
     # then x0.6, as for a start from any other robot's source
     assert report["std_scale"] == f"x0.6: mean std {0.6 * float(start.exp().mean()):.3f}"
+    # Its noise control on Walker2d: an untrained network with its normaliser and its std
+    from turret.experiments.controls import save_untrained
+
+    save_untrained(
+        "Walker2d", tmp_path / "noise", LOCAL, normaliser_from=str(tmp_path / "set"),
+        log_std_from=str(tmp_path / "set"),
+    )  # fmt: skip
+    noise, _ = load_policy(tmp_path / "noise")
+    torch.testing.assert_close(noise.log_std.detach(), start)
+    torch.testing.assert_close(noise.obs_normalizer.mean, source.obs_normalizer.mean)
+
+
+def test_a_set_run_exports_to_the_zoo_with_each_robots_evaluation(tmp_path, monkeypatch):
+    import turret.experiments.zoo as zoo
+    from turret.experiments.zoo_card import card_markdown
+
+    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path / "zoo")
+    train(tiny(tmp_path / "set", total_timesteps=128), LOCAL)
+    zoo.export_run(tmp_path / "set", "both")
+    ev = zoo.evaluate_entry("both", episodes=2)
+    assert set(ev["robots"]) == {"Hopper", "Ant"} and "deterministic" not in ev
+    from turret.api import load
+
+    agent = load(tmp_path / "zoo" / "both", env="Ant")  # what `turret eval --env Ant` runs
+    env = agent.make_env()
+    obs, _ = env.reset(seed=zoo.EVAL_SEED)
+    done, ret = False, 0.0
+    while not done:
+        obs, r, term, trunc, _ = env.step(agent.predict(obs)[0])
+        ret, done = ret + r, term or trunc
+    assert ev["robots"]["Ant"]["deterministic"]["returns"][0] == round(ret, 2)
+    entry = {**json.loads((tmp_path / "zoo" / "both" / "zoo.json").read_text()), "eval": ev}
+    assert entry["robots"] == ["Hopper", "Ant"]
+    entry["drives"] = zoo.robots_driven("both")
+    assert entry["drives"][:2] == ["Hopper", "Ant"] and "Walker2d" in entry["drives"]
+    card = card_markdown(entry)
+    assert "for the robots Hopper, Ant at once" in card
+    for robot in ("Hopper", "Ant"):
+        r = ev["robots"][robot]["sampled"]
+        assert f"| {robot} | sampled | {r['mean']:.1f} ± {r['std']:.1f} |" in card

@@ -81,13 +81,17 @@ def save_untrained(
         policy.obs_normalizer.load_state_dict(src)
     if log_std_from is not None:
         trained = trained_policy(log_std_from)
-        if trained.log_std.shape != policy.log_std.shape:
+        if hasattr(trained, "log_std_for"):  # a policy of several robots: its std for this one
+            with torch.no_grad():
+                policy.log_std.copy_(trained.log_std_for(policy.morphology))
+        elif trained.log_std.shape != policy.log_std.shape:
             raise CheckpointError(
                 f"{log_std_from} has {trained.log_std.numel()} actions, {env_id} "
                 f"{policy.log_std.numel()}; --log-std-from needs a policy of the same robot"
             )
-        with torch.no_grad():
-            policy.log_std.copy_(trained.log_std)
+        else:
+            with torch.no_grad():
+                policy.log_std.copy_(trained.log_std)
     run_dir.mkdir(parents=True, exist_ok=True)
     meta = policy_meta(spec.name, model_cfg, info, spec.obs_mode)
     meta.update(

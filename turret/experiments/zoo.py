@@ -203,6 +203,7 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     entry = {
         "name": name,
         "env": meta["env"]["env_id"],
+        **({"robots": meta["env"]["robots"]["names"]} if meta["env"].get("robots") else {}),
         "method": meta["method"],
         "preset": preset,
         "action_decoder": decoder,
@@ -235,6 +236,7 @@ def evaluate_entry(name: str, episodes: int = EVAL_EPISODES, seed: int = EVAL_SE
 
     from turret.algos.evaluate import evaluate_episodes
     from turret.algos.loading import load_policy
+    from turret.envs.morphology import Morphology
     from turret.persist.provenance import code_version
 
     policy, meta = load_policy(ZOO_DIR / name)
@@ -243,20 +245,33 @@ def evaluate_entry(name: str, episodes: int = EVAL_EPISODES, seed: int = EVAL_SE
     torch.set_num_threads(1)
     out: dict[str, Any] = {"episodes": episodes, "seed": seed}
     out["tensors_sha256"] = meta.get("tensors_sha256")
-    try:
+
+    def both_modes(acting: Any, env_id: str) -> dict[str, Any]:
+        modes = {}
         for mode in ("deterministic", "sampled"):
             torch.manual_seed(seed)
             result = evaluate_episodes(
-                policy, env["env_id"], env["obs_mode"], episodes, seed,
-                mode == "deterministic", env.get("env_kwargs") or {},
+                acting, env_id, env["obs_mode"], episodes, seed, mode == "deterministic",
+                env.get("env_kwargs") or {},
             )  # fmt: skip
             returns = [round(float(r), 2) for r in result["return"]]
-            out[mode] = {
+            modes[mode] = {
                 "mean": round(float(np.mean(returns)), 1),
                 "std": round(float(np.std(returns)), 1),
                 "returns": returns,
                 "mean_length": round(float(np.mean(result["length"])), 1),
             }
+        return modes
+
+    try:
+        robots = env.get("robots")
+        if robots:  # a policy of several robots: each robot with its own plain policy
+            out["robots"] = {
+                robot: both_modes(policy.for_morphology(Morphology.from_dict(m)), robot)
+                for robot, m in zip(robots["names"], robots["morphologies"], strict=True)
+            }
+        else:
+            out.update(both_modes(policy, env["env_id"]))
     finally:
         torch.set_num_threads(threads)
     out["command"] = f"python -m turret.experiments.zoo --evaluate {name}"
@@ -276,12 +291,12 @@ def robots_driven(name: str) -> list[str]:
     from turret.envs.registry import list_robots
 
     policy, meta = load_policy(ZOO_DIR / name)
-    own = meta["env"]["env_id"]
-    drives = [own]
+    own = (meta["env"].get("robots") or {}).get("names") or [meta["env"]["env_id"]]
+    drives = list(own)
     if not hasattr(policy, "for_morphology"):
         return drives
     for robot, _ in list_robots():
-        if robot == own:
+        if robot in own:
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

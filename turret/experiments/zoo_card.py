@@ -47,7 +47,9 @@ def card_markdown(entry: dict[str, Any]) -> str:
 
 def _what(entry: dict[str, Any]) -> str:
     method = entry["method"]
-    text = f"{_KINDS.get(method, f'A `{method}` policy')} for {entry['env']}, trained "
+    robots = entry.get("robots")
+    what = f"the robots {', '.join(robots)} at once" if robots else entry["env"]
+    text = f"{_KINDS.get(method, f'A `{method}` policy')} for {what}, trained "
     text += f"{entry['steps']:,} steps"
     if method == "turret":
         decoder = entry.get("action_decoder") or "global"
@@ -91,6 +93,8 @@ def _evaluation(entry: dict[str, Any]) -> list[str]:
     code = ev.get("code_version") or {}
     commit = (code.get("git_commit") or "unrecorded")[:7]
     commit += " with uncommitted changes" if code.get("git_dirty") else ""
+    if "robots" in ev:
+        return _robot_set_evaluation(entry, ev, commit)
     lines = [
         f"{ev['episodes']} whole episodes on {entry['env']} per row, env seeds from "
         f"{ev['seed']}, of `model.safetensors` with sha256 {ev['tensors_sha256'][:12]}...: "
@@ -107,6 +111,27 @@ def _evaluation(entry: dict[str, Any]) -> list[str]:
         )
     same = f"`turret eval --run {entry['name']} --episodes {ev['episodes']}`"
     return [*lines, "", f"The mean-action row is also {same}."]
+
+
+def _robot_set_evaluation(entry: dict[str, Any], ev: dict[str, Any], commit: str) -> list[str]:
+    """The evaluation of a policy of several robots: one row per robot and mode."""
+    lines = [
+        f"{ev['episodes']} whole episodes per robot of the set and row, env seeds from "
+        f"{ev['seed']}, of `model.safetensors` with sha256 {ev['tensors_sha256'][:12]}...: "
+        f"`{ev['command']}` ({ev['date']}, commit {commit}):",
+        "",
+        "| robot | actions | return, mean ± std | min | max | mean length |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for robot, modes in ev["robots"].items():
+        for mode, label in (("deterministic", "mean action"), ("sampled", "sampled")):
+            r = modes[mode]
+            lines.append(
+                f"| {robot} | {label} | {r['mean']:.1f} ± {r['std']:.1f} | "
+                f"{min(r['returns']):.1f} | {max(r['returns']):.1f} | {r['mean_length']:.0f} |"
+            )
+    same = f"`turret eval --run {entry['name']} --env ROBOT --episodes {ev['episodes']}`"
+    return [*lines, "", f"A mean-action row is also {same}."]
 
 
 def limits(entry: dict[str, Any]) -> list[str]:
