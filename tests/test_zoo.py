@@ -88,7 +88,12 @@ def test_zoo_entry_loads_and_matches_its_record(entry):
     assert logged[-1] == entry["steps"]  # the curve ends where the model was saved
     steps, returns = read_curve(path)
     assert round(final_return(steps, returns), 1) == entry["final_return"]
-    env = turret.make(entry["env"], obs_mode="flat" if entry["method"] == "ppo" else "graph")
+    robot = entry.get("robots", [entry["env"]])[0]  # a robot set's entry: its first robot
+    kwargs = meta["env"].get("env_kwargs") or {}
+    obs_mode = "flat" if entry["method"] == "ppo" else "graph"
+    env = turret.make(robot, obs_mode=obs_mode, **kwargs)
+    if "robots" in entry:
+        policy = policy.for_morphology(env.unwrapped.morphology)
     obs, _ = env.reset(seed=0)
     with torch.no_grad():
         action = policy.distribution(torch.from_numpy(obs)[None]).mean
@@ -103,17 +108,21 @@ def test_card_is_its_zoo_json_and_its_numbers_are_its_evaluation(entry):
     # the evaluation is of these weights, 16 episodes each way, from the recorded command
     assert ev["tensors_sha256"] == _meta(name)["tensors_sha256"]
     assert ev["episodes"] == 16 and ev["command"].endswith(f"--evaluate {name}")
-    for mode in ("deterministic", "sampled"):
-        returns = ev[mode]["returns"]
-        assert len(returns) == 16
-        assert ev[mode]["mean"] == round(float(np.mean(returns)), 1)
-        assert ev[mode]["std"] == round(float(np.std(returns)), 1)
-        row = f"{ev[mode]['mean']:.1f} ± {ev[mode]['std']:.1f} | {min(returns):.1f} |"
-        assert row in card_markdown(entry)
-    assert entry["drives"][0] == entry["env"] and set(entry["drives"]) <= set(ROBOTS)
+    robots = entry.get("robots")  # a robot set's entry is evaluated on each of its robots
+    for modes in ev["robots"].values() if robots else [ev]:
+        for mode in ("deterministic", "sampled"):
+            returns = modes[mode]["returns"]
+            assert len(returns) == 16
+            assert modes[mode]["mean"] == round(float(np.mean(returns)), 1)
+            assert modes[mode]["std"] == round(float(np.std(returns)), 1)
+            row = f"{modes[mode]['mean']:.1f} ± {modes[mode]['std']:.1f} | {min(returns):.1f} |"
+            assert row in card_markdown(entry)
+    own = robots or [entry["env"]]
+    assert entry["drives"][: len(own)] == own
+    assert set(entry["drives"]) - set(own) <= set(ROBOTS)
     per_joint = entry["method"] == "turret" and entry.get("action_decoder", "global") != "global"
     if per_joint:  # a per-joint decoder acts on every robot's graph
-        assert sorted(entry["drives"]) == sorted(ROBOTS)
+        assert set(entry["drives"]) == set(ROBOTS) | set(own)
     elif entry["method"] == "turret":  # the global decoder: robots with as many actions
         actions = {r: turret.make(r).action_space.shape for r in entry["drives"]}
         assert set(actions.values()) == {actions[entry["env"]]}
@@ -149,8 +158,8 @@ def test_an_entry_evaluates_again_to_its_cards_numbers(name):
 def test_every_entry_evaluates_again_to_its_cards_numbers(entry):
     _skip_on_another_platform(entry["eval"])
     again = evaluate_entry(entry["name"])
-    for mode in ("deterministic", "sampled"):
-        assert again[mode] == entry["eval"][mode], mode
+    for key in ("robots",) if "robots" in entry["eval"] else ("deterministic", "sampled"):
+        assert again[key] == entry["eval"][key], key
 
 
 def test_plain_names_name_each_robots_recommended_per_joint_local_entry():

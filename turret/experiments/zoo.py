@@ -198,7 +198,8 @@ def export_run(run_dir: str | Path, name: str) -> Path:
     run = config.get("run", config)
     preset = network_preset(meta)
     decoder = network_decoder(meta)
-    flags = ppo_flags(run.get("ppo") or {}) + (f" --model.preset {preset}" if preset else "")
+    flags = f" --env-kwargs '{run['env_kwargs']}'" if run.get("env_kwargs") else ""
+    flags += ppo_flags(run.get("ppo") or {}) + (f" --model.preset {preset}" if preset else "")
     flags += f" --model.action-decoder {decoder}" if decoder and decoder != "global" else ""
     entry = {
         "name": name,
