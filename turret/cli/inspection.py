@@ -42,6 +42,11 @@ def eval_command(cfg: EvalConfig) -> None:
     from turret.algos.evaluate import evaluate_episodes
     from turret.persist.config import parse_env_kwargs
 
+    import torch
+
+    # One thread, as training: a second one only spins against a busy core (measured 50x
+    # slower beside a training on the 2-core VM) and these networks are small.
+    torch.set_num_threads(1)
     env_kwargs = None if cfg.env_kwargs is None else parse_env_kwargs(cfg.env_kwargs)
     agent = api.load(cfg.run, cfg.env, env_kwargs=env_kwargs)
     if cfg.std_scale != 1.0:
