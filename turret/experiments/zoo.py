@@ -296,12 +296,14 @@ def robots_driven(name: str) -> list[str]:
     drives = list(own)
     if not hasattr(policy, "for_morphology"):
         return drives
+    features = (meta["env"].get("env_kwargs") or {}).get("features")
+    kwargs = {} if features is None else {"features": features}  # the set it reads
     for robot, _ in list_robots():
         if robot in own:
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            env = make_env(robot, "graph")
+            env = make_env(robot, "graph", kwargs)
         try:
             policy.for_morphology(env.unwrapped.morphology)
             drives.append(robot)
