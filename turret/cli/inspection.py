@@ -37,12 +37,11 @@ class EvalConfig:
 def eval_command(cfg: EvalConfig) -> None:
     """Evaluate a trained policy and print the mean and std of its return."""
     import numpy as np
+    import torch
 
     from turret import api
     from turret.algos.evaluate import evaluate_episodes
     from turret.persist.config import parse_env_kwargs
-
-    import torch
 
     # One thread, as training: a second one only spins against a busy core (measured 50x
     # slower beside a training on the 2-core VM) and these networks are small.
