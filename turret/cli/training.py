@@ -356,6 +356,8 @@ class UntrainedConfig:
     log_std_from: str | None = None
     """Copy this trained policy's log-std too (same robot): the noise control of a
     fine-tune (--init-from, init_target), which starts with the source's std."""
+    env_kwargs: str = ""
+    """Env constructor arguments as a JSON object, as the policy it stands in for was trained with (e.g. '{"features": "descriptors"}')."""
     model: StructuredConfig = dataclasses.field(default_factory=lambda: _structured()())
     """The network (match the sources it stands in for, e.g. --model.preset paper for the
     zoo's)."""
@@ -375,9 +377,13 @@ def untrained_options(argv: list[str] | None = None) -> type:
 def untrained_command(cfg: Any) -> None:
     """Save an untrained structured policy: the noise-source control of a transfer."""
     from turret.experiments.controls import save_untrained
+    from turret.persist.config import parse_env_kwargs
 
     model = config(_structured(), cfg.model)
-    path = save_untrained(cfg.env, cfg.out, model, cfg.seed, cfg.normaliser_from, cfg.log_std_from)
+    path = save_untrained(
+        cfg.env, cfg.out, model, cfg.seed, cfg.normaliser_from, cfg.log_std_from,
+        parse_env_kwargs(cfg.env_kwargs),
+    )  # fmt: skip
     print(f"untrained {model.preset} policy for {cfg.env}: {path}")
 
 

@@ -118,6 +118,8 @@ def _recommended_rows() -> list[tuple[str, ...]]:
 
 def _returns(entry: dict[str, Any], mode: str) -> str:
     ev = entry.get("eval")
+    if ev and "robots" in ev:  # a robot set's policy: one row per robot on its card
+        return "per robot"
     return f"{ev[mode]['mean']:.1f} ± {ev[mode]['std']:.1f}" if ev else "-"
 
 
