@@ -365,10 +365,11 @@ def test_evaluate_actions_matches_distribution_and_value():
 
 def test_registered_as_method_turret():
     from turret.algos.policy import get_method
+    from turret.nn.turret_method import make_policy
 
     spec = get_method("turret")
     assert spec.obs_mode == "graph" and spec.config_cls is StructuredConfig
-    assert spec.factory is make_turret_policy
+    assert spec.factory is make_policy  # one robot: make_turret_policy; a robot set: its own
 
 
 def test_factory_rejects_an_env_without_a_graph():
