@@ -228,6 +228,8 @@ def test_a_set_needs_the_turret_method_and_a_per_joint_decoder(tmp_path, hopper_
         train(tiny(tmp_path / "ppo", method="ppo"))
     with pytest.raises(ConfigError, match="per-joint action decoder"):
         MultiRobotPolicy(hopper_ant, StructuredConfig(action_decoder="global"))
+    with pytest.raises(ConfigError, match="mask padded nodes"):
+        MultiRobotPolicy(hopper_ant, dataclasses.replace(LOCAL, readout_mask=False))
 
 
 def test_repeated_env_flags_name_one_set():

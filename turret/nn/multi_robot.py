@@ -63,6 +63,12 @@ class MultiRobotPolicy(TurretPolicy):
                 "every joint of any graph): add --model.action-decoder per_joint_local (or "
                 "per_joint)"
             )
+        if not cfg.readout_mask:
+            raise ConfigError(
+                "training on several robots needs the readout to mask padded nodes (their "
+                "zero rows would enter every smaller robot's s_emb): drop "
+                "--model.no-readout-mask"
+            )
         first = robots.morphologies[0]
         super().__init__(first, first.num_actuators, cfg)
         self.robots = robots
