@@ -62,7 +62,7 @@ from turret.algos.run_setup import (
 )
 from turret.algos.stop import StopRequests
 from turret.algos.vec_env import VecEnv
-from turret.envs.robot_set import robot_names as envs_of_set
+from turret.envs.robot_set import robot_names
 from turret.errors import CheckpointError, ConfigError, TurretError
 from turret.persist.checkpoint import (
     atomic_write_json,
@@ -339,7 +339,7 @@ def initial_policy(
     )
     if init_report is None:  # a method that starts from a source by itself (init_target)
         init_report = getattr(policy, "init_report", None)
-    if cfg.init_renormalize and envs_of_set(cfg.env):
+    if cfg.init_renormalize and robot_names(cfg.env):
         raise ConfigError(
             "--init-renormalize is for a start on one robot; a policy of several robots "
             "updates its one normaliser from all of them as it trains"
@@ -541,8 +541,10 @@ def metrics_row(
     robots = robot_returns(t.envs, ep_returns, ep_envs)
     ret = float(np.mean(ep_returns)) if ep_returns else math.nan
     if robots:  # a robot set's return is its robots' mean: short episodes do not outweigh
-        means = [v for k, v in robots.items() if k.endswith("episodic_return") and v == v]
-        ret = float(np.mean(means)) if means else math.nan
+        names = t.envs.robots.names
+        means = [robots[f"robots/{n}/episodic_return"] for n in names]
+        ended = [m for m in means if not math.isnan(m)]
+        ret = float(np.mean(ended)) if ended else math.nan
     return {
         "global_step": t.global_step,
         "update": update + 1,

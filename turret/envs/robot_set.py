@@ -91,11 +91,9 @@ class RobotSet:
             ConfigError: the robots read different node feature sets.
             UnknownEnvError: a name is no robot.
         """
-        from turret.envs.registry import make
-
         morphologies = []
         for name in names:
-            env = make(name, obs_mode="graph", disable_env_checker=True, **dict(env_kwargs or {}))
+            env = _graph_env(name, env_kwargs)
             morphologies.append(env.unwrapped.morphology)
             env.close()
         robots = cls(tuple(names), tuple(morphologies))
@@ -219,13 +217,15 @@ class PaddedRobot(gym.Wrapper):
         return self._pad(obs), reward, terminated, truncated, info
 
 
+def _graph_env(name: str, env_kwargs: dict[str, Any] | None) -> gym.Env:
+    """Robot ``name`` with graph observations, as a run makes its envs."""
+    from turret.envs.registry import make
+
+    return make(name, obs_mode="graph", disable_env_checker=True, **dict(env_kwargs or {}))
+
+
 def make_robot_env(
     robots: RobotSet, index: int, env_kwargs: dict[str, Any] | None = None
 ) -> PaddedRobot:
     """Robot ``index`` of the set as an env of the set's batch."""
-    from turret.envs.registry import make
-
-    env = make(
-        robots.names[index], obs_mode="graph", disable_env_checker=True, **dict(env_kwargs or {})
-    )
-    return PaddedRobot(env, index, robots)
+    return PaddedRobot(_graph_env(robots.names[index], env_kwargs), index, robots)

@@ -239,7 +239,6 @@ def evaluate_entry(name: str, episodes: int = EVAL_EPISODES, seed: int = EVAL_SE
 
     from turret.algos.evaluate import evaluate_episodes
     from turret.algos.loading import load_policy
-    from turret.envs.morphology import Morphology
     from turret.persist.provenance import code_version
 
     policy, meta = load_policy(ZOO_DIR / name)
@@ -267,11 +266,11 @@ def evaluate_entry(name: str, episodes: int = EVAL_EPISODES, seed: int = EVAL_SE
         return modes
 
     try:
-        robots = env.get("robots")
-        if robots:  # a policy of several robots: each robot with its own plain policy
+        robots = getattr(policy, "robots", None)
+        if robots is not None:  # a policy of several robots: each with its own plain policy
             out["robots"] = {
-                robot: both_modes(policy.for_morphology(Morphology.from_dict(m)), robot)
-                for robot, m in zip(robots["names"], robots["morphologies"], strict=True)
+                robot: both_modes(policy.for_morphology(m), robot)
+                for robot, m in zip(robots.names, robots.morphologies, strict=True)
             }
         else:
             out.update(both_modes(policy, env["env_id"]))

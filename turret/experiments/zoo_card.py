@@ -84,7 +84,22 @@ def _trained(entry: dict[str, Any]) -> str:
     )
 
 
+#: The two rows of an evaluation: ``zoo.json``'s key and the card's label.
+_MODES = (("deterministic", "mean action"), ("sampled", "sampled"))
+
+
+def _mode_rows(modes: dict[str, Any], first: str = "") -> list[str]:
+    """One table row per mode of ``modes`` (``first``: the cells before the label)."""
+    return [
+        f"| {first}{label} | {r['mean']:.1f} ± {r['std']:.1f} | {min(r['returns']):.1f} | "
+        f"{max(r['returns']):.1f} | {r['mean_length']:.0f} |"
+        for mode, label in _MODES
+        for r in (modes[mode],)
+    ]
+
+
 def _evaluation(entry: dict[str, Any]) -> list[str]:
+    """The card's evaluation: a row per mode, for a robot set's policy per robot too."""
     ev = entry.get("eval")
     if not ev:
         return [
@@ -93,45 +108,29 @@ def _evaluation(entry: dict[str, Any]) -> list[str]:
     code = ev.get("code_version") or {}
     commit = (code.get("git_commit") or "unrecorded")[:7]
     commit += " with uncommitted changes" if code.get("git_dirty") else ""
-    if "robots" in ev:
-        return _robot_set_evaluation(entry, ev, commit)
+    robots = ev.get("robots")
+    where = "per robot of the set and row" if robots else f"on {entry['env']} per row"
     lines = [
-        f"{ev['episodes']} whole episodes on {entry['env']} per row, env seeds from "
+        f"{ev['episodes']} whole episodes {where}, env seeds from "
         f"{ev['seed']}, of `model.safetensors` with sha256 {ev['tensors_sha256'][:12]}...: "
         f"`{ev['command']}` ({ev['date']}, commit {commit}):",
         "",
+    ]
+    if robots:
+        lines += ["| robot | actions | return, mean ± std | min | max | mean length |"]
+        lines += ["|---|---|---:|---:|---:|---:|"]
+        lines += [
+            row for robot, modes in robots.items() for row in _mode_rows(modes, f"{robot} | ")
+        ]
+        same = f"`turret eval --run {entry['name']} --env ROBOT --episodes {ev['episodes']}`"
+        return [*lines, "", f"A mean-action row is also {same}."]
+    lines += [
         "| actions | return, mean ± std | min | max | mean length |",
         "|---|---:|---:|---:|---:|",
     ]
-    for mode, label in (("deterministic", "mean action"), ("sampled", "sampled")):
-        r = ev[mode]
-        lines.append(
-            f"| {label} | {r['mean']:.1f} ± {r['std']:.1f} | {min(r['returns']):.1f} | "
-            f"{max(r['returns']):.1f} | {r['mean_length']:.0f} |"
-        )
+    lines += _mode_rows(ev)
     same = f"`turret eval --run {entry['name']} --episodes {ev['episodes']}`"
     return [*lines, "", f"The mean-action row is also {same}."]
-
-
-def _robot_set_evaluation(entry: dict[str, Any], ev: dict[str, Any], commit: str) -> list[str]:
-    """The evaluation of a policy of several robots: one row per robot and mode."""
-    lines = [
-        f"{ev['episodes']} whole episodes per robot of the set and row, env seeds from "
-        f"{ev['seed']}, of `model.safetensors` with sha256 {ev['tensors_sha256'][:12]}...: "
-        f"`{ev['command']}` ({ev['date']}, commit {commit}):",
-        "",
-        "| robot | actions | return, mean ± std | min | max | mean length |",
-        "|---|---|---:|---:|---:|---:|",
-    ]
-    for robot, modes in ev["robots"].items():
-        for mode, label in (("deterministic", "mean action"), ("sampled", "sampled")):
-            r = modes[mode]
-            lines.append(
-                f"| {robot} | {label} | {r['mean']:.1f} ± {r['std']:.1f} | "
-                f"{min(r['returns']):.1f} | {max(r['returns']):.1f} | {r['mean_length']:.0f} |"
-            )
-    same = f"`turret eval --run {entry['name']} --env ROBOT --episodes {ev['episodes']}`"
-    return [*lines, "", f"A mean-action row is also {same}."]
 
 
 def limits(entry: dict[str, Any]) -> list[str]:
